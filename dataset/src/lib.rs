@@ -1,0 +1,1 @@
+//! navifleet-dataset (in progress)

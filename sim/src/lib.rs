@@ -1,0 +1,1 @@
+//! navifleet-sim (in progress)
