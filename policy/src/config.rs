@@ -609,7 +609,7 @@ mod tests {
     #[test]
     fn bad_fields_are_named() {
         let mut c = PolicyConfig::reference();
-        c.unet.down_dims = vec![64, 128, 256, 512];
+        c.unet.down_dims = vec![64, 128, 256, 512, 1024];
         let e = c.validate().unwrap_err().to_string();
         assert!(e.contains("unet.down_dims"), "{e}");
 

@@ -17,7 +17,9 @@
 #![deny(missing_docs)]
 
 pub mod actions;
+pub mod bridge;
 pub mod config;
+pub mod ddpm;
 pub mod device;
 pub mod encoder;
 pub mod error;
