@@ -11,6 +11,11 @@
 //! - [`bridge`]: DDBM VE bridge — preconditioning, loss, σ grids, Heun/Euler sampler.
 //! - [`ddpm`]: the NoMaD DDPM baseline scheduler.
 //! - [`prior`]: Gaussian, rule-based and CVAE priors producing x_T.
+//! - [`model`]: `NaviBridge`, the four-child network parallel to the official state dict.
+//! - [`processor`]: uint8 images → normalised tensors; host batches → device batches.
+//! - [`losses`]: the training objective of every method and prior, and the CVAE pre-training loss.
+//! - [`inference`]: `Policy`: encode once, generate N action chunks, predict goal distances.
+//! - [`checkpoint`]: strict safetensors + JSON sidecar I/O, atomic writes.
 //!
 //! The crate never picks a device: callers pass a `burn::tensor::Device` (see [`device`]).
 
@@ -18,15 +23,22 @@
 
 pub mod actions;
 pub mod bridge;
+pub mod checkpoint;
 pub mod config;
 pub mod ddpm;
 pub mod device;
 pub mod encoder;
 pub mod error;
 pub mod heads;
+pub mod inference;
+pub mod losses;
+pub mod model;
 pub mod prior;
+pub mod processor;
 pub mod unet;
 
 pub use actions::ActionStats;
 pub use config::{Method, PolicyConfig, PriorKind};
 pub use error::{PolicyError, Result};
+pub use inference::{EncodedContext, GenerateOptions, Generated, Policy};
+pub use model::NaviBridge;

@@ -4,9 +4,8 @@
 //! It is generic over the denoiser (any `(x, σ) → D(x, σ)`) and over its noise source, so tests run
 //! it with a toy denoiser and fixed noise, and the model plugs in its preconditioned UNet.
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 use rand::Rng;
-use rand_distr::StandardNormal;
 
 use super::sigmas::karras_sigmas;
 use crate::config::{BridgeConfig, SamplerKind};
@@ -90,9 +89,7 @@ pub struct HostNoise<R>(pub R);
 
 impl<R: Rng> NoiseSource for HostNoise<R> {
     fn standard_normal(&mut self, shape: [usize; 3], device: &Device) -> Tensor<3> {
-        let n = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| self.0.sample(StandardNormal)).collect();
-        Tensor::from_data(TensorData::new(v, shape), device)
+        crate::prior::normal(shape, &mut self.0, device)
     }
 }
 

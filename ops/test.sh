@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# The whole navifleet test suite, from a fresh clone: installs what the tests need, then runs
+# formatting, lints and every test. README.md documents this command; .ci/run calls it.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# Python is only the independent reader/writer that proves our files interoperate.
+python3 -m pip install --quiet --disable-pip-version-check \
+  "mcap==1.6.0" "mcap-ros2-support==0.6.0" "numpy<3" 2>&1 | tail -n 3 || {
+  echo "pip install failed: the MCAP/ROS 2 interop tests need mcap, mcap-ros2-support and numpy" >&2
+  exit 1
+}
+export NAVIFLEET_REQUIRE_PY=1
+
+cargo fmt --all --check
+cargo clippy --workspace --all-targets -- -D warnings
+cargo test --workspace

@@ -1,0 +1,181 @@
+//! Policy benchmark: medians for the rows the official PyTorch code was measured on (spec §9),
+//! for the `reference` and `small` presets on the flex backend with 2 rayon threads.
+//!
+//! `cargo bench -p navifleet-policy --bench policy [-- --quick] [-- --preset small]`
+//! Prints a Markdown table (median and p90 over the timed runs, after warm-up).
+
+use std::time::{Duration, Instant};
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::tensor::{Device, Distribution, Tensor};
+use navifleet_policy::config::{Method, PolicyConfig, PriorKind};
+use navifleet_policy::losses::training_loss;
+use navifleet_policy::processor::TrainBatch;
+use navifleet_policy::{GenerateOptions, Policy};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+
+struct Row {
+    preset: &'static str,
+    work: String,
+    median_ms: f64,
+    p90_ms: f64,
+    runs: usize,
+}
+
+/// Times `f` until `budget` is spent (at least `min_runs`, at most `max_runs`) after `warmup` calls.
+fn time(mut f: impl FnMut(), warmup: usize, min_runs: usize, max_runs: usize, budget: Duration) -> (f64, f64, usize) {
+    for _ in 0..warmup {
+        f();
+    }
+    let start = Instant::now();
+    let mut samples = Vec::new();
+    while samples.len() < min_runs || (samples.len() < max_runs && start.elapsed() < budget) {
+        let t = Instant::now();
+        f();
+        samples.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    samples.sort_by(f64::total_cmp);
+    let median = samples[samples.len() / 2];
+    let p90 = samples[(samples.len() * 9 / 10).min(samples.len() - 1)];
+    (median, p90, samples.len())
+}
+
+fn images(b: usize, ch: usize, cfg: &PolicyConfig, device: &Device) -> Tensor<4> {
+    let [w, h] = cfg.image_size;
+    Tensor::random([b, ch, h, w], Distribution::Normal(0.0, 1.0), device)
+}
+
+fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, rows: &mut Vec<Row>) {
+    let device = Device::flex();
+    let budget = Duration::from_secs_f64(if quick { 1.0 } else { 4.0 });
+    let (warm, min) = if quick { (1, 3) } else { (3, 10) };
+    let f3 = 3 * cfg.num_frames();
+    let mut push = |work: String, (median_ms, p90_ms, runs): (f64, f64, usize)| {
+        println!("{name:>9} | {work:<48} | {median_ms:>9.2} ms (p90 {p90_ms:.2}, n={runs})");
+        rows.push(Row {
+            preset: name,
+            work,
+            median_ms,
+            p90_ms,
+            runs,
+        });
+    };
+    let model = match cfg.init_model(&device) {
+        Ok(m) => m,
+        Err(e) => {
+            eprintln!("cannot build {name}: {e}");
+            return;
+        }
+    };
+    let Ok(policy) = Policy::new(cfg.clone(), model, None) else {
+        return;
+    };
+    let mut rng = StdRng::seed_from_u64(0);
+
+    for b in [1usize, 8] {
+        let obs = images(b, f3, &cfg, &device);
+        let goal = images(b, 3, &cfg, &device);
+        let mask = Tensor::<1>::ones([b], &device);
+        push(
+            format!("encoder B={b}"),
+            time(|| drop(policy.encode(obs.clone(), goal.clone(), mask.clone()).c.into_data()), warm, min, 200, budget),
+        );
+    }
+
+    let Ok(c) = policy.encode(images(1, f3, &cfg, &device), images(1, 3, &cfg, &device), Tensor::ones([1], &device)) else { return };
+    let unet = &policy.model.noise_pred_net;
+    let x = Tensor::<3>::random([1, cfg.len_traj_pred, 2], Distribution::Normal(0.0, 1.0), &device);
+    let cond = unet.precompute_cond(c.c.clone());
+    let ts = Tensor::<1>::full([1], 100.0, &device);
+    push(
+        "one denoiser call B=1".to_string(),
+        time(|| drop(unet.forward_with_cond(x.clone(), ts.clone(), &cond).into_data()), warm, min, 500, budget),
+    );
+
+    let mut generate = |b: usize, n: usize, k: usize, method: Method, rng: &mut StdRng| {
+        let mut p = policy.clone();
+        p.config.method = method;
+        let obs = images(b, f3, &cfg, &device);
+        let goal = images(b, 3, &cfg, &device);
+        let mask = Tensor::<1>::ones([b], &device);
+        let opts = GenerateOptions {
+            prior: PriorKind::Gaussian,
+            steps: k,
+            num_samples: n,
+        };
+        time(
+            || {
+                let ctx = p.encode(obs.clone(), goal.clone(), mask.clone());
+                if let Ok(g) = p.generate(&ctx, &opts, rng) {
+                    drop(g.waypoints.into_data());
+                }
+            },
+            warm,
+            min,
+            100,
+            budget,
+        )
+    };
+    for b in [1usize, 8] {
+        for k in [1usize, 4, 7, 10] {
+            push(format!("generate gaussian B={b} k={k}"), generate(b, 1, k, Method::Bridge, &mut rng));
+        }
+    }
+    push("1 context × 8 samples k=10".to_string(), generate(1, 8, 10, Method::Bridge, &mut rng));
+    push("NoMaD DDPM B=1 k=10".to_string(), generate(1, 1, 10, Method::Ddpm, &mut rng));
+
+    // One training step at B=32: forward + backward + AdamW.
+    let tdev = Device::flex().autodiff();
+    let Ok(mut tmodel) = cfg.init_model(&tdev) else { return };
+    let b = 32;
+    let [w, h] = cfg.image_size;
+    let batch = TrainBatch {
+        obs: Tensor::random([b, f3, h, w], Distribution::Normal(0.0, 1.0), &tdev),
+        goal: Tensor::random([b, 3, h, w], Distribution::Normal(0.0, 1.0), &tdev),
+        actions: Tensor::random([b, cfg.len_traj_pred, 2], Distribution::Uniform(0.0, 3.0), &tdev),
+        distance: Tensor::random([b], Distribution::Uniform(0.0, 20.0), &tdev),
+        action_mask: Tensor::ones([b], &tdev),
+        action_category: Tensor::zeros([b], &tdev),
+    };
+    let mut opt = AdamWConfig::new().with_weight_decay(0.01).init();
+    let mut trng = StdRng::seed_from_u64(1);
+    let step_budget = Duration::from_secs_f64(if quick { 5.0 } else { 20.0 });
+    push(
+        "train step B=32 (fwd + bwd + AdamW)".to_string(),
+        time(
+            || {
+                if let Ok(terms) = training_loss(&tmodel, None, &cfg, &batch, 0.5, &mut trng) {
+                    let grads = GradientsParams::from_grads(terms.total.backward(), &tmodel);
+                    tmodel = opt.step(1e-4, tmodel.clone(), grads);
+                }
+            },
+            1,
+            3,
+            20,
+            step_budget,
+        ),
+    );
+    drop(tmodel.valid());
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let quick = args.iter().any(|a| a == "--quick");
+    let only = args.iter().position(|a| a == "--preset").and_then(|i| args.get(i + 1)).cloned();
+    if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(2).build_global() {
+        eprintln!("rayon pool: {e}");
+    }
+    let mut rows = Vec::new();
+    for (name, cfg) in [("reference", PolicyConfig::reference()), ("small", PolicyConfig::small())] {
+        if only.as_deref().is_some_and(|o| o != name) {
+            continue;
+        }
+        bench_preset(name, cfg, quick, &mut rows);
+    }
+    println!("\n| preset | work | median ms | p90 ms | runs |\n|---|---|---|---|---|");
+    for r in &rows {
+        println!("| {} | {} | {:.2} | {:.2} | {} |", r.preset, r.work, r.median_ms, r.p90_ms, r.runs);
+    }
+}

@@ -1,0 +1,208 @@
+//! Policy checkpoint I/O: weights as safetensors (burn-store) plus a JSON sidecar with the model
+//! configuration, action statistics and default prior.
+//!
+//! Loading is strict: a file whose tensors do not match the model exactly (missing, unexpected or
+//! wrongly shaped) is refused with the lists. Records trained on an autodiff device load into a
+//! plain inference device unchanged. Writes are atomic (temp file, fsync, rename, fsync dir) so a
+//! crash never leaves a half-written checkpoint under the final name.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{PolicyConfig, PriorKind};
+use crate::error::{PolicyError, Result};
+use crate::inference::Policy;
+use crate::model::NaviBridge;
+use crate::prior::cvae::Cvae;
+
+/// Version of the sidecar / directory layout; bumped on incompatible changes.
+pub const FORMAT_VERSION: u32 = 1;
+/// The network's weights inside a policy directory.
+pub const MODEL_FILE: &str = "model.safetensors";
+/// The CVAE prior's weights, when present.
+pub const CVAE_FILE: &str = "cvae.safetensors";
+/// The JSON sidecar.
+pub const SIDECAR_FILE: &str = "policy.json";
+
+/// What travels beside the weights so they are never loaded into a model of another shape.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySidecar {
+    /// [`FORMAT_VERSION`] at write time.
+    pub format_version: u32,
+    /// The full model configuration (includes the action statistics).
+    pub config: PolicyConfig,
+    /// The prior the policy was trained with and uses by default.
+    pub prior: PriorKind,
+    /// Whether a CVAE file accompanies the model.
+    pub has_cvae: bool,
+}
+
+impl PolicySidecar {
+    /// Parses and checks a sidecar.
+    pub fn from_json(bytes: &[u8], path: &Path) -> Result<Self> {
+        let err = |reason: String| PolicyError::Sidecar {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let s: Self = serde_json::from_slice(bytes).map_err(|e| err(e.to_string()))?;
+        if s.format_version != FORMAT_VERSION {
+            return Err(err(format!(
+                "format version {} is not supported by this build (expects {FORMAT_VERSION}); re-export the checkpoint with a matching navifleet",
+                s.format_version
+            )));
+        }
+        s.config.validate()?;
+        Ok(s)
+    }
+}
+
+/// Serialises any module's tensors to safetensors bytes.
+pub fn module_to_bytes<M: ModuleSnapshot>(module: &M) -> Result<Vec<u8>> {
+    let mut store = SafetensorsStore::from_bytes(None);
+    module.save_into(&mut store).map_err(|e| PolicyError::Store(e.to_string()))?;
+    store.get_bytes().map_err(|e| PolicyError::Store(e.to_string()))
+}
+
+/// Loads safetensors bytes into `module` strictly: every tensor must be present, used and of the
+/// right shape.
+pub fn module_from_bytes<M: ModuleSnapshot>(mut module: M, bytes: Vec<u8>) -> Result<M> {
+    let mut store = SafetensorsStore::from_bytes(Some(bytes)).allow_partial(true);
+    let res = module.load_from(&mut store).map_err(|e| PolicyError::Store(e.to_string()))?;
+    if !res.missing.is_empty() || !res.unused.is_empty() || !res.errors.is_empty() {
+        return Err(PolicyError::TensorMismatch {
+            missing: res.missing.into_iter().map(|(p, _)| p).collect(),
+            unexpected: res.unused,
+            detail: if res.errors.is_empty() {
+                String::new()
+            } else {
+                format!("; errors: {:?}", res.errors)
+            },
+        });
+    }
+    Ok(module)
+}
+
+/// Writes `bytes` to `path` atomically: temp file in the same directory, fsync, rename, fsync dir.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let io = |source: std::io::Error| PolicyError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp: PathBuf = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let mut f = fs::File::create(&tmp).map_err(io)?;
+    f.write_all(bytes).map_err(io)?;
+    f.sync_all().map_err(io)?;
+    drop(f);
+    fs::rename(&tmp, path).map_err(io)?;
+    fs::File::open(dir).and_then(|d| d.sync_all()).map_err(io)
+}
+
+/// Saves a policy directory: `model.safetensors`, optional `cvae.safetensors`, `policy.json`
+/// (written last, so a directory with a sidecar is complete).
+pub fn save_policy(dir: &Path, config: &PolicyConfig, prior: PriorKind, model: &NaviBridge, cvae: Option<&Cvae>) -> Result<()> {
+    fs::create_dir_all(dir).map_err(|source| PolicyError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    write_atomic(&dir.join(MODEL_FILE), &module_to_bytes(model)?)?;
+    if let Some(c) = cvae {
+        write_atomic(&dir.join(CVAE_FILE), &module_to_bytes(c)?)?;
+    }
+    let sidecar = PolicySidecar {
+        format_version: FORMAT_VERSION,
+        config: config.clone(),
+        prior,
+        has_cvae: cvae.is_some(),
+    };
+    let json = serde_json::to_vec_pretty(&sidecar).map_err(|e| PolicyError::Store(e.to_string()))?;
+    write_atomic(&dir.join(SIDECAR_FILE), &json)
+}
+
+/// Loads a policy directory onto `device` (plain or autodiff), strictly.
+pub fn load_policy(dir: &Path, device: &Device) -> Result<(PolicySidecar, Policy)> {
+    let read = |p: PathBuf| fs::read(&p).map_err(|source| PolicyError::Io { path: p, source });
+    let sidecar_path = dir.join(SIDECAR_FILE);
+    let sidecar = PolicySidecar::from_json(&read(sidecar_path.clone())?, &sidecar_path)?;
+    let model = module_from_bytes(sidecar.config.init_model(device)?, read(dir.join(MODEL_FILE))?)?;
+    let cvae = if sidecar.has_cvae {
+        Some(module_from_bytes(sidecar.config.init_cvae(device)?, read(dir.join(CVAE_FILE))?)?)
+    } else {
+        None
+    };
+    let policy = Policy::new(sidecar.config.clone(), model.no_grad(), cvae)?;
+    Ok((sidecar, policy))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Tensor;
+
+    fn tmpdir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("navifleet-policy-{name}-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn autodiff_trained_record_loads_on_plain_device() {
+        let cfg = PolicyConfig::small();
+        let train = cfg.init_model(&Device::flex().autodiff()).unwrap();
+        let dir = tmpdir("roundtrip");
+        save_policy(&dir, &cfg, PriorKind::Gaussian, &train, None).unwrap();
+        let (side, policy) = load_policy(&dir, &Device::flex()).unwrap();
+        assert_eq!(side.config, cfg);
+        let c = Tensor::<2>::ones([2, cfg.encoder.encoding_size], &Device::flex());
+        let a = train.valid().to_device(&Device::flex()).distance(c.clone());
+        let b = policy.model.distance(c);
+        let d: f32 = (a - b).abs().max().into_scalar();
+        assert!(d < 1e-5, "outputs differ by {d}");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn mismatched_tensors_are_listed() {
+        let dir = tmpdir("mismatch");
+        let small = PolicyConfig::small();
+        let model = small.init_model(&Device::flex()).unwrap();
+        save_policy(&dir, &small, PriorKind::Gaussian, &model, None).unwrap();
+        // A sidecar that claims another UNet width: shapes no longer match.
+        let mut other = small.clone();
+        other.unet.down_dims = vec![16, 32, 64];
+        let side = PolicySidecar {
+            format_version: FORMAT_VERSION,
+            config: other,
+            prior: PriorKind::Gaussian,
+            has_cvae: false,
+        };
+        write_atomic(&dir.join(SIDECAR_FILE), &serde_json::to_vec(&side).unwrap()).unwrap();
+        let e = load_policy(&dir, &Device::flex()).unwrap_err().to_string();
+        assert!(e.contains("noise_pred_net"), "{e}");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn bad_sidecars_are_refused() {
+        let p = Path::new("policy.json");
+        assert!(PolicySidecar::from_json(b"{", p).is_err());
+        let mut v = serde_json::to_value(PolicySidecar {
+            format_version: FORMAT_VERSION,
+            config: PolicyConfig::small(),
+            prior: PriorKind::Gaussian,
+            has_cvae: false,
+        })
+        .unwrap();
+        v["format_version"] = serde_json::json!(99);
+        let e = PolicySidecar::from_json(&serde_json::to_vec(&v).unwrap(), p).unwrap_err().to_string();
+        assert!(e.contains("format version 99"), "{e}");
+    }
+}
