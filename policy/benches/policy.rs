@@ -77,11 +77,20 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, rows: &mut V
     for b in [1usize, 8] {
         let obs = images(b, f3, &cfg, &device);
         let goal = images(b, 3, &cfg, &device);
-        let mask = Tensor::<1>::ones([b], &device);
-        push(
-            format!("encoder B={b}"),
-            time(|| drop(policy.encode(obs.clone(), goal.clone(), mask.clone()).c.into_data()), warm, min, 200, budget),
-        );
+        // Goal used (mask 0): all five backbones run, as the reference always does.
+        let mask = Tensor::<1>::zeros([b], &device);
+        let encode = || {
+            if let Ok(ctx) = policy.encode(obs.clone(), goal.clone(), mask.clone()) {
+                drop(ctx.c.into_data());
+            }
+        };
+        push(format!("encoder B={b}"), time(encode, warm, min, 200, budget));
+        let masked = || {
+            if let Ok(ctx) = policy.encode_masked(obs.clone()) {
+                drop(ctx.c.into_data());
+            }
+        };
+        push(format!("encoder B={b}, goal masked (goal backbone skipped)"), time(masked, warm, min, 200, budget));
     }
 
     let Ok(c) = policy.encode(images(1, f3, &cfg, &device), images(1, 3, &cfg, &device), Tensor::ones([1], &device)) else { return };
@@ -99,7 +108,7 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, rows: &mut V
         p.config.method = method;
         let obs = images(b, f3, &cfg, &device);
         let goal = images(b, 3, &cfg, &device);
-        let mask = Tensor::<1>::ones([b], &device);
+        let mask = Tensor::<1>::zeros([b], &device);
         let opts = GenerateOptions {
             prior: PriorKind::Gaussian,
             steps: k,
@@ -107,8 +116,9 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, rows: &mut V
         };
         time(
             || {
-                let ctx = p.encode(obs.clone(), goal.clone(), mask.clone());
-                if let Ok(g) = p.generate(&ctx, &opts, rng) {
+                if let Ok(ctx) = p.encode(obs.clone(), goal.clone(), mask.clone())
+                    && let Ok(g) = p.generate(&ctx, &opts, rng)
+                {
                     drop(g.waypoints.into_data());
                 }
             },

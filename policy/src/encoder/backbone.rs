@@ -41,26 +41,12 @@ impl Backbone {
     /// [current ‖ goal]).
     pub fn new(config: &BackboneConfig, in_channels: usize, device: &Device) -> Self {
         match config {
-            BackboneConfig::EfficientNetB0 {
-                dropout,
-                drop_connect,
-            } => Self::EfficientNetB0(EfficientNet::b0(
-                in_channels,
-                *dropout,
-                *drop_connect,
-                device,
-            )),
-            BackboneConfig::SmallCnn {
-                channels,
-                features_per_group,
-                dropout,
-            } => Self::SmallCnn(SmallCnn::new(
-                in_channels,
-                channels,
-                *features_per_group,
-                *dropout,
-                device,
-            )),
+            BackboneConfig::EfficientNetB0 { dropout, drop_connect } => {
+                Self::EfficientNetB0(EfficientNet::b0(in_channels, *dropout, *drop_connect, device))
+            }
+            BackboneConfig::SmallCnn { channels, features_per_group, dropout } => {
+                Self::SmallCnn(SmallCnn::new(in_channels, channels, *features_per_group, *dropout, device))
+            }
         }
     }
 
@@ -83,9 +69,9 @@ impl Backbone {
     /// The convs that change the resolution, in order (1×1 stride-1 convs keep it).
     fn resolution_convs(&self) -> Vec<&Conv2d> {
         match self {
-            Self::EfficientNetB0(net) => std::iter::once(&net.conv_stem)
-                .chain(net.blocks.iter().map(|b| &b.depthwise_conv))
-                .collect(),
+            Self::EfficientNetB0(net) => {
+                std::iter::once(&net.conv_stem).chain(net.blocks.iter().map(|b| &b.depthwise_conv)).collect()
+            }
             Self::SmallCnn(cnn) => cnn.stages.iter().map(|s| &s.conv).collect(),
         }
     }
@@ -95,18 +81,12 @@ impl Backbone {
     pub fn check_input(&self, op: &'static str, dims: [usize; 4]) -> Result<()> {
         let [n, c, h, w] = dims;
         let fits = |side: usize, axis: usize| {
-            self.resolution_convs()
-                .into_iter()
-                .try_fold(side, |s, conv| conv_side(conv, s, axis))
-                .is_some()
+            self.resolution_convs().into_iter().try_fold(side, |s, conv| conv_side(conv, s, axis)).is_some()
         };
         if n == 0 || c != self.in_channels() || !fits(h, 0) || !fits(w, 1) {
             return Err(PolicyError::Shape {
                 op,
-                expected: format!(
-                    "[N >= 1, {}, H, W] with H, W large enough",
-                    self.in_channels()
-                ),
+                expected: format!("[N >= 1, {}, H, W] with H, W large enough", self.in_channels()),
                 got: dims.to_vec(),
             });
         }

@@ -8,9 +8,11 @@
 use burn::module::{Flag, Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Dropout, DropoutConfig, GroupNorm, GroupNormConfig, PaddingConfig2d};
-use burn::tensor::activation::{sigmoid, silu};
+use burn::tensor::activation::sigmoid;
 use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Distribution, Tensor};
+
+use super::ops::{group_norm, pointwise, pointwise_pooled, swish};
 
 /// The resolution `efficientnet_pytorch` precomputes its "static same" padding for, whatever the
 /// real input size is. Reproducing this (not true same padding) is what makes imported weights
@@ -46,11 +48,7 @@ fn static_same_padding(k: usize, s: usize, image: usize) -> PaddingConfig2d {
     let out = image.div_ceil(s);
     let total = ((out - 1) * s + k).saturating_sub(image);
     let (lo, hi) = (total / 2, total - total / 2);
-    if total == 0 {
-        PaddingConfig2d::Valid
-    } else {
-        PaddingConfig2d::Explicit(lo, lo, hi, hi)
-    }
+    if total == 0 { PaddingConfig2d::Valid } else { PaddingConfig2d::Explicit(lo, lo, hi, hi) }
 }
 
 fn conv(c_in: usize, c_out: usize, k: usize, s: usize, image: usize, device: &Device) -> Conv2d {
@@ -62,10 +60,8 @@ fn conv(c_in: usize, c_out: usize, k: usize, s: usize, image: usize, device: &De
 }
 
 /// The reference's norm: GroupNorm with 16 channels per group, eps 1e-5, affine.
-fn group_norm(channels: usize, device: &Device) -> GroupNorm {
-    GroupNormConfig::new(channels / 16, channels)
-        .with_epsilon(1e-5)
-        .init(device)
+fn new_group_norm(channels: usize, device: &Device) -> GroupNorm {
+    GroupNormConfig::new(channels / 16, channels).with_epsilon(1e-5).init(device)
 }
 
 /// Stochastic depth on a residual branch: each sample's branch is zeroed with probability `prob`
@@ -84,10 +80,7 @@ pub struct DropConnect {
 impl DropConnect {
     /// A drop-connect layer with drop probability `prob`.
     pub fn new(prob: f64) -> Self {
-        Self {
-            prob,
-            training: Param::from_bool(true),
-        }
+        Self { prob, training: Param::from_bool(true) }
     }
 
     /// Applies drop-connect (training only).
@@ -103,9 +96,8 @@ impl DropConnect {
         }
         let keep = 1.0 - self.prob;
         let [batch, ..] = input.dims();
-        let mask = Tensor::<4>::random([batch, 1, 1, 1], Distribution::Uniform(0.0, 1.0), &device)
-            .add_scalar(keep)
-            .floor();
+        let mask =
+            Tensor::<4>::random([batch, 1, 1, 1], Distribution::Uniform(0.0, 1.0), &device).add_scalar(keep).floor();
         input * mask.div_scalar(keep)
     }
 }
@@ -149,7 +141,7 @@ impl MbConv {
             (None, None)
         } else {
             let conv = conv(c_in, mid, 1, 1, image, device);
-            (Some(conv), Some(group_norm(mid, device)))
+            (Some(conv), Some(new_group_norm(mid, device)))
         };
         let depthwise_conv = Conv2dConfig::new([mid, mid], [k, k])
             .with_stride([s, s])
@@ -163,11 +155,11 @@ impl MbConv {
             expand_conv,
             bn0,
             depthwise_conv,
-            bn1: group_norm(mid, device),
+            bn1: new_group_norm(mid, device),
             se_reduce: se(mid, squeezed),
             se_expand: se(squeezed, mid),
             project_conv: conv(mid, c_out, 1, 1, image.div_ceil(s), device),
-            bn2: group_norm(c_out, device),
+            bn2: new_group_norm(c_out, device),
             drop_connect: DropConnect::new(drop_connect),
             residual: s == 1 && c_in == c_out,
         }
@@ -178,20 +170,19 @@ impl MbConv {
     /// # Shapes
     ///
     /// - input: `[N, C_in, H, W]`
-    /// - output: `[N, C_out, H/s, W/s]` (rounded up)
+    /// - output: `[N, C_out, H', W']`, `H' = ⌊H/2⌋` for stride 2 (the 224-px padding), else `H`
     pub fn forward(&self, input: Tensor<4>) -> Tensor<4> {
         let shortcut = self.residual.then(|| input.clone());
         let mut x = input;
         if let (Some(conv), Some(bn)) = (&self.expand_conv, &self.bn0) {
-            x = silu(bn.forward(conv.forward(x)));
+            x = swish(group_norm(bn, pointwise(conv, x)));
         }
-        x = silu(self.bn1.forward(self.depthwise_conv.forward(x)));
-        let squeezed = adaptive_avg_pool2d(x.clone(), [1, 1]);
-        let excite = self
-            .se_expand
-            .forward(silu(self.se_reduce.forward(squeezed)));
-        x = x * sigmoid(excite);
-        x = self.bn2.forward(self.project_conv.forward(x));
+        x = swish(group_norm(&self.bn1, self.depthwise_conv.forward(x)));
+        let [n, mid, _, _] = x.dims();
+        let squeezed = adaptive_avg_pool2d(x.clone(), [1, 1]).reshape([n, mid]);
+        let excite = pointwise_pooled(&self.se_expand, swish(pointwise_pooled(&self.se_reduce, squeezed)));
+        x = x * sigmoid(excite).reshape([n, mid, 1, 1]);
+        x = group_norm(&self.bn2, pointwise(&self.project_conv, x));
         match shortcut {
             Some(input) => self.drop_connect.forward(x) + input,
             None => x,
@@ -233,10 +224,10 @@ impl EfficientNet {
         }
         Self {
             conv_stem,
-            bn0: group_norm(32, device),
+            bn0: new_group_norm(32, device),
             blocks,
             conv_head: conv(320, EFFICIENTNET_B0_FEATURES, 1, 1, image, device),
-            bn1: group_norm(EFFICIENTNET_B0_FEATURES, device),
+            bn1: new_group_norm(EFFICIENTNET_B0_FEATURES, device),
             dropout: DropoutConfig::new(dropout).init(),
         }
     }
@@ -246,13 +237,13 @@ impl EfficientNet {
     /// # Shapes
     ///
     /// - input: `[N, in_channels, H, W]`
-    /// - output: `[N, 1280, H/32, W/32]` (each halving rounded up; 3×3 for 96×96)
+    /// - output: `[N, 1280, H', W']`, five halvings `n → ⌊n/2⌋` (3×3 for 96×96)
     pub fn forward_features(&self, input: Tensor<4>) -> Tensor<4> {
-        let mut x = silu(self.bn0.forward(self.conv_stem.forward(input)));
+        let mut x = swish(group_norm(&self.bn0, self.conv_stem.forward(input)));
         for block in &self.blocks {
             x = block.forward(x);
         }
-        silu(self.bn1.forward(self.conv_head.forward(x)))
+        swish(group_norm(&self.bn1, pointwise(&self.conv_head, x)))
     }
 
     /// Pooled features: `forward_features`, global average pool, flatten, dropout.
@@ -273,7 +264,7 @@ impl EfficientNet {
 mod tests {
     use super::*;
     use burn::tensor::TensorData;
-    use burn::tensor::Distribution;
+    use burn::tensor::activation::silu;
 
     #[test]
     fn parameter_counts_match_the_reference() {
@@ -321,11 +312,7 @@ mod tests {
         let at = |r: usize, c: usize| -> f32 {
             let (r, c) = (r as isize - pad_lo as isize, c as isize - pad_lo as isize);
             let inside = (0..n as isize).contains(&r) && (0..n as isize).contains(&c);
-            if inside {
-                x[r as usize * n + c as usize]
-            } else {
-                0.0
-            }
+            if inside { x[r as usize * n + c as usize] } else { 0.0 }
         };
         for i in 0..out {
             for j in 0..out {
@@ -350,10 +337,7 @@ mod tests {
     fn spatial_sizes_for_96px() {
         let dev = Device::flex();
         let net = EfficientNet::b0(3, 0.0, 0.0, &dev);
-        let mut x = silu(
-            net.bn0
-                .forward(net.conv_stem.forward(Tensor::zeros([1, 3, 96, 96], &dev))),
-        );
+        let mut x = silu(net.bn0.forward(net.conv_stem.forward(Tensor::zeros([1, 3, 96, 96], &dev))));
         assert_eq!(x.dims(), [1, 32, 48, 48]);
         // Last block of each group and the side length after it.
         let ends = [(0, 48), (2, 24), (4, 12), (7, 6), (10, 6), (14, 3), (15, 3)];
@@ -390,126 +374,5 @@ mod tests {
         let frozen = DropConnect::new(0.5).valid();
         let z = frozen.forward(Tensor::<4>::ones([8, 2, 1, 1], &train));
         assert!(z.try_to_vec_as::<f32>().unwrap().iter().all(|a| *a == 1.0));
-    }
-
-    /// Per-op breakdown of one B0 forward at 96 px (diagnostic; `--ignored --nocapture`).
-    #[test]
-    #[ignore]
-    fn profile_b0() {
-        let dev = Device::flex();
-        let net = EfficientNet::b0(3, 0.0, 0.0, &dev);
-        let x = Tensor::<4>::random([1, 3, 96, 96], Distribution::Default, &dev);
-        let t = |name: &str, f: &dyn Fn() -> Tensor<4>| {
-            let _ = f().try_to_vec_as::<f32>().unwrap();
-            let best = (0..10)
-                .map(|_| {
-                    let s = std::time::Instant::now();
-                    let _ = f().try_to_vec_as::<f32>().unwrap();
-                    s.elapsed().as_secs_f64() * 1e3
-                })
-                .fold(f64::MAX, f64::min);
-            eprintln!("{name:>24}: {best:.3} ms");
-        };
-        t("features total", &|| net.forward_features(x.clone()));
-        t("stem conv", &|| net.conv_stem.forward(x.clone()));
-        let s = net.conv_stem.forward(x.clone());
-        t("stem gn", &|| net.bn0.forward(s.clone()));
-        t("stem silu", &|| silu(s.clone()));
-        let mut h = silu(net.bn0.forward(s));
-        for (i, b) in net.blocks.iter().enumerate() {
-            t(&format!("block {i} {:?}", h.dims()), &|| b.forward(h.clone()));
-            if i == 1 || i == 9 {
-                let e = b.expand_conv.as_ref().unwrap().forward(h.clone());
-                t("  expand", &|| b.expand_conv.as_ref().unwrap().forward(h.clone()));
-                t("  gn0", &|| b.bn0.as_ref().unwrap().forward(e.clone()));
-                t("  silu", &|| silu(e.clone()));
-                t("  dw", &|| b.depthwise_conv.forward(e.clone()));
-                let d = b.depthwise_conv.forward(e.clone());
-                t("  gn1", &|| b.bn1.forward(d.clone()));
-                t("  pool", &|| adaptive_avg_pool2d(d.clone(), [1, 1]));
-                let p = adaptive_avg_pool2d(d.clone(), [1, 1]);
-                t("  se", &|| b.se_expand.forward(silu(b.se_reduce.forward(p.clone()))));
-                t("  se mul", &|| d.clone() * sigmoid(p.clone()));
-                t("  project", &|| b.project_conv.forward(d.clone()));
-            }
-            h = b.forward(h);
-        }
-        t("head conv", &|| net.conv_head.forward(h.clone()));
-    }
-
-    #[test]
-    #[ignore]
-    fn micro_gn_silu() {
-        use burn::tensor::module::layer_norm;
-        let dev = Device::flex();
-        let bench = |name: &str, f: &dyn Fn() -> Tensor<4>| {
-            let _ = f().try_to_vec_as::<f32>().unwrap();
-            let best = (0..20)
-                .map(|_| {
-                    let s = std::time::Instant::now();
-                    let _ = f().try_to_vec_as::<f32>().unwrap();
-                    s.elapsed().as_secs_f64() * 1e3
-                })
-                .fold(f64::MAX, f64::min);
-            eprintln!("{name:>28}: {best:.3} ms");
-            let s = std::time::Instant::now();
-            for _ in 0..20 {
-                let _ = f();
-            }
-            eprintln!("{:>28}  {:.3} ms without readback", "", s.elapsed().as_secs_f64() * 50.0);
-        };
-        for shape in [[4usize, 96, 48, 48], [4, 1152, 3, 3]] {
-            let x = Tensor::<4>::random(shape, Distribution::Default, &dev);
-            let c = shape[1];
-            let gn = group_norm(c, &dev);
-            eprintln!("{shape:?}");
-            bench("copy", &|| x.clone().add_scalar(0.0));
-            bench("burn gn", &|| gn.forward(x.clone()));
-            let g = gn.num_groups;
-            let rest = c / g * shape[2] * shape[3];
-            let ones = Tensor::<1>::ones([rest], &dev);
-            let gamma = gn.gamma.as_ref().unwrap().val().reshape([1, c, 1, 1]);
-            let beta = gn.beta.as_ref().unwrap().val().reshape([1, c, 1, 1]);
-            bench("ln gn", &|| {
-                layer_norm(x.clone().reshape([shape[0], g, rest]), ones.clone(), None, 1e-5)
-                    .reshape(shape)
-                    * gamma.clone()
-                    + beta.clone()
-            });
-            bench("ln only", &|| {
-                layer_norm(x.clone().reshape([shape[0], g, rest]), ones.clone(), None, 1e-5)
-                    .reshape(shape)
-            });
-            bench("affine", &|| x.clone() * gamma.clone() + beta.clone());
-            bench("silu", &|| silu(x.clone()));
-            bench("sigmoid", &|| sigmoid(x.clone()));
-            bench("x/(1+exp(-x))", &|| x.clone() / x.clone().neg().exp().add_scalar(1.0));
-            bench("tanh form", &|| {
-                let h = x.clone().mul_scalar(0.5);
-                h.clone() + h.clone() * h.tanh()
-            });
-            bench("mul", &|| x.clone() * x.clone());
-            let r = x.clone().reshape([shape[0], g, rest]);
-            let m3 = r.clone().mean_dim(2);
-            bench("mean_dim", &|| r.clone().mean_dim(2).reshape([shape[0], g, 1, 1]));
-            bench("sum_dim", &|| r.clone().sum_dim(2).reshape([shape[0], g, 1, 1]));
-            bench("sub bcast", &|| (r.clone() - m3.clone()).reshape(shape));
-            bench("square", &|| r.clone().square().reshape(shape));
-            bench("div bcast", &|| (r.clone() / m3.clone()).reshape(shape));
-            bench("mul bcast c", &|| x.clone() * gamma.clone());
-            let ones_col = Tensor::<2>::ones([rest, 1], &dev);
-            let r2 = x.clone().reshape([shape[0] * g, rest]);
-            bench("matmul sum", &|| r2.clone().matmul(ones_col.clone()).reshape([shape[0], g, 1, 1]));
-            bench("mm gn", &|| {
-                let n = shape[0];
-                let r = x.clone().reshape([n * g, rest]);
-                let mean = r.clone().matmul(ones_col.clone()).div_scalar(rest as f64);
-                let d = r - mean;
-                let var = d.clone().square().matmul(ones_col.clone()).div_scalar(rest as f64);
-                let inv = var.add_scalar(1e-5).sqrt().recip().reshape([n, g, 1, 1]);
-                let inv = inv.expand([n, g, c / g, 1]).reshape([n, c, 1, 1]);
-                d.reshape(shape) * (inv * gamma.clone()) + beta.clone()
-            });
-        }
     }
 }

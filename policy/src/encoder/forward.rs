@@ -9,11 +9,7 @@ use super::VisionEncoder;
 use crate::error::{PolicyError, Result};
 
 fn shape_error(op: &'static str, expected: String, got: &[usize]) -> PolicyError {
-    PolicyError::Shape {
-        op,
-        expected,
-        got: got.to_vec(),
-    }
+    PolicyError::Shape { op, expected, got: got.to_vec() }
 }
 
 impl VisionEncoder {
@@ -24,11 +20,8 @@ impl VisionEncoder {
     /// - frames: `[N, 3, H, W]`, ImageNet-normalised
     /// - output: `[N, E]`
     pub fn try_encode_frames(&self, frames: Tensor<4>) -> Result<Tensor<2>> {
-        self.obs_encoder
-            .check_input("VisionEncoder::encode_frames", frames.dims())?;
-        Ok(self
-            .compress_obs_enc
-            .forward(self.obs_encoder.forward(frames)))
+        self.obs_encoder.check_input("VisionEncoder::encode_frames", frames.dims())?;
+        Ok(self.compress_obs_enc.forward(self.obs_encoder.forward(frames)))
     }
 
     /// The goal token from the current frame and the goal image (channels in that order).
@@ -40,17 +33,11 @@ impl VisionEncoder {
     pub fn try_encode_goal(&self, current: Tensor<4>, goal: Tensor<4>) -> Result<Tensor<2>> {
         let op = "VisionEncoder::encode_goal";
         if goal.dims() != current.dims() {
-            return Err(shape_error(
-                op,
-                format!("{:?} (as current)", current.dims()),
-                &goal.dims(),
-            ));
+            return Err(shape_error(op, format!("{:?} (as current)", current.dims()), &goal.dims()));
         }
         let obsgoal = Tensor::cat(vec![current, goal], 1);
         self.goal_encoder.check_input(op, obsgoal.dims())?;
-        Ok(self
-            .compress_goal_enc
-            .forward(self.goal_encoder.forward(obsgoal)))
+        Ok(self.compress_goal_enc.forward(self.goal_encoder.forward(obsgoal)))
     }
 
     /// Observation stack → one token per frame, oldest first.
@@ -64,17 +51,10 @@ impl VisionEncoder {
         let f = self.num_frames;
         if c != 3 * f {
             let expected = format!("[B, {}, H, W]", 3 * f);
-            return Err(shape_error(
-                "VisionEncoder::encode_obs",
-                expected,
-                &obs.dims(),
-            ));
+            return Err(shape_error("VisionEncoder::encode_obs", expected, &obs.dims()));
         }
         // Frame-major along the batch (all B of frame 0, then frame 1, …) as the reference does.
-        let frames = obs
-            .reshape([b, f, 3, h, w])
-            .swap_dims(0, 1)
-            .reshape([f * b, 3, h, w]);
+        let frames = obs.reshape([b, f, 3, h, w]).swap_dims(0, 1).reshape([f * b, 3, h, w]);
         let tokens = self.try_encode_frames(frames)?;
         let e = tokens.dims()[1];
         Ok(tokens.reshape([f, b, e]).swap_dims(0, 1))
@@ -90,30 +70,28 @@ impl VisionEncoder {
     /// - goal_token: `[B, E]`
     /// - goal_mask: `[B]`, 1.0 = goal masked (exploration), 0.0 = goal used (> 0.5 counts as 1)
     /// - output: `[B, E]`
-    pub fn try_fuse(
-        &self,
-        obs_tokens: Tensor<3>,
-        goal_token: Tensor<2>,
-        goal_mask: Tensor<1>,
-    ) -> Result<Tensor<2>> {
+    pub fn try_fuse(&self, obs_tokens: Tensor<3>, goal_token: Tensor<2>, goal_mask: Tensor<1>) -> Result<Tensor<2>> {
+        let [b, _, e] = self.check_tokens("VisionEncoder::fuse", &obs_tokens)?;
+        if goal_token.dims() != [b, e] {
+            let expected = format!("[{b}, {e}]");
+            return Err(shape_error("VisionEncoder::fuse (goal_token)", expected, &goal_token.dims()));
+        }
+        let masked = read_mask(&goal_mask, b)?;
+        self.fuse_checked(obs_tokens, goal_token, &masked)
+    }
+
+    fn check_tokens(&self, op: &'static str, obs_tokens: &Tensor<3>) -> Result<[usize; 3]> {
         let [b, f, e] = obs_tokens.dims();
         let want = [b, self.num_frames, self.encoding_size()];
         if [b, f, e] != want || b == 0 {
-            return Err(shape_error(
-                "VisionEncoder::fuse",
-                format!("{want:?}"),
-                &[b, f, e],
-            ));
+            return Err(shape_error(op, format!("{want:?}"), &[b, f, e]));
         }
-        if goal_token.dims() != [b, e] {
-            let expected = format!("[{b}, {e}]");
-            return Err(shape_error(
-                "VisionEncoder::fuse (goal_token)",
-                expected,
-                &goal_token.dims(),
-            ));
-        }
-        let masked = read_mask(&goal_mask, b)?;
+        Ok(want)
+    }
+
+    /// `fuse` on checked shapes, with the mask already on the host.
+    fn fuse_checked(&self, obs_tokens: Tensor<3>, goal_token: Tensor<2>, masked: &[bool]) -> Result<Tensor<2>> {
+        let [b, f, e] = obs_tokens.dims();
         if masked.iter().all(|m| *m) {
             return self.try_fuse_masked(obs_tokens);
         }
@@ -121,17 +99,10 @@ impl VisionEncoder {
         let tokens = Tensor::cat(vec![obs_tokens, goal_token.unsqueeze_dim(1)], 1);
         let tokens = self.positional_encoding.forward(tokens)?;
         if !masked.iter().any(|m| *m) {
-            return Ok(self
-                .sa_encoder
-                .forward(tokens, None)
-                .mean_dim(1)
-                .reshape([b, e]));
+            return Ok(self.sa_encoder.forward(tokens, None).mean_dim(1).reshape([b, e]));
         }
         let s = f + 1;
-        let padding: Vec<bool> = masked
-            .iter()
-            .flat_map(|m| (0..s).map(move |i| *m && i == f))
-            .collect();
+        let padding: Vec<bool> = masked.iter().flat_map(|m| (0..s).map(move |i| *m && i == f)).collect();
         let padding = Tensor::<2, Bool>::from_data(TensorData::new(padding, [b, s]), &device);
         let out = self.sa_encoder.forward(tokens, Some(padding));
         // Mean over the unmasked tokens as one weighted sum: 1/(F+1−m) per kept token, 0 for a
@@ -154,21 +125,9 @@ impl VisionEncoder {
     /// - obs_tokens: `[B, F, E]`
     /// - output: `[B, E]`
     pub fn try_fuse_masked(&self, obs_tokens: Tensor<3>) -> Result<Tensor<2>> {
-        let [b, f, e] = obs_tokens.dims();
-        let want = [b, self.num_frames, self.encoding_size()];
-        if [b, f, e] != want || b == 0 {
-            return Err(shape_error(
-                "VisionEncoder::fuse_masked",
-                format!("{want:?}"),
-                &[b, f, e],
-            ));
-        }
+        let [b, _, e] = self.check_tokens("VisionEncoder::fuse_masked", &obs_tokens)?;
         let tokens = self.positional_encoding.forward(obs_tokens)?;
-        Ok(self
-            .sa_encoder
-            .forward(tokens, None)
-            .mean_dim(1)
-            .reshape([b, e]))
+        Ok(self.sa_encoder.forward(tokens, None).mean_dim(1).reshape([b, e]))
     }
 
     /// The context vector c. Skips the goal backbone when every sample's goal is masked.
@@ -179,12 +138,7 @@ impl VisionEncoder {
     /// - goal: `[B, 3, H, W]`
     /// - goal_mask: `[B]`, 1.0 = goal masked, 0.0 = goal used
     /// - output: `[B, E]`
-    pub fn try_forward(
-        &self,
-        obs: Tensor<4>,
-        goal: Tensor<4>,
-        goal_mask: Tensor<1>,
-    ) -> Result<Tensor<2>> {
+    pub fn try_forward(&self, obs: Tensor<4>, goal: Tensor<4>, goal_mask: Tensor<1>) -> Result<Tensor<2>> {
         let [b, c, h, w] = obs.dims();
         if c != 3 * self.num_frames {
             let expected = format!("[B, {}, H, W]", 3 * self.num_frames);
@@ -192,19 +146,16 @@ impl VisionEncoder {
         }
         if goal.dims() != [b, 3, h, w] {
             let expected = format!("[{b}, 3, {h}, {w}]");
-            return Err(shape_error(
-                "VisionEncoder::forward (goal)",
-                expected,
-                &goal.dims(),
-            ));
+            return Err(shape_error("VisionEncoder::forward (goal)", expected, &goal.dims()));
         }
-        if read_mask(&goal_mask, b)?.iter().all(|m| *m) {
+        let masked = read_mask(&goal_mask, b)?;
+        if masked.iter().all(|m| *m) {
             return self.try_forward_masked(obs);
         }
         let current = obs.clone().narrow(1, c - 3, 3);
         let obs_tokens = self.try_encode_obs(obs)?;
         let goal_token = self.try_encode_goal(current, goal)?;
-        self.try_fuse(obs_tokens, goal_token, goal_mask)
+        self.fuse_checked(obs_tokens, goal_token, &masked)
     }
 
     /// The context vector with the goal masked for every sample (exploration); no goal image is
@@ -222,14 +173,10 @@ impl VisionEncoder {
 /// The mask as host booleans: it only steers control flow and builds tiny constant tensors.
 fn read_mask(goal_mask: &Tensor<1>, batch: usize) -> Result<Vec<bool>> {
     if goal_mask.dims() != [batch] {
-        return Err(shape_error(
-            "VisionEncoder (goal_mask)",
-            format!("[{batch}]"),
-            &goal_mask.dims(),
-        ));
+        return Err(shape_error("VisionEncoder (goal_mask)", format!("[{batch}]"), &goal_mask.dims()));
     }
-    let values = goal_mask.try_to_vec_as::<f32>().map_err(|e| {
-        PolicyError::Unsupported(format!("reading goal_mask back from the device: {e}"))
-    })?;
+    let values = goal_mask
+        .try_to_vec_as::<f32>()
+        .map_err(|e| PolicyError::Unsupported(format!("reading goal_mask back from the device: {e}")))?;
     Ok(values.into_iter().map(|v| v > 0.5).collect())
 }

@@ -19,6 +19,7 @@
 mod backbone;
 mod efficientnet;
 mod forward;
+mod ops;
 mod pos_encoding;
 mod small_cnn;
 #[cfg(test)]
@@ -199,12 +200,7 @@ impl VisionEncoder {
     /// # Panics
     ///
     /// On a shape mismatch; see [`VisionEncoder::try_fuse`].
-    pub fn fuse(
-        &self,
-        obs_tokens: Tensor<3>,
-        goal_token: Tensor<2>,
-        goal_mask: Tensor<1>,
-    ) -> Tensor<2> {
+    pub fn fuse(&self, obs_tokens: Tensor<3>, goal_token: Tensor<2>, goal_mask: Tensor<1>) -> Tensor<2> {
         or_panic(self.try_fuse(obs_tokens, goal_token, goal_mask))
     }
 

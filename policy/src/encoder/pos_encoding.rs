@@ -37,13 +37,8 @@ pub fn sinusoid_table(max_seq_len: usize, d_model: usize) -> Vec<f32> {
 impl PositionalEncoding {
     /// Builds the table for `max_seq_len` positions of width `d_model` on `device`.
     pub fn new(max_seq_len: usize, d_model: usize, device: &Device) -> Self {
-        let data = TensorData::new(
-            sinusoid_table(max_seq_len, d_model),
-            [1, max_seq_len, d_model],
-        );
-        Self {
-            pos_enc: Tensor::from_data(data, device),
-        }
+        let data = TensorData::new(sinusoid_table(max_seq_len, d_model), [1, max_seq_len, d_model]);
+        Self { pos_enc: Tensor::from_data(data, device) }
     }
 
     /// Adds the encoding of positions `0..S` to the tokens.
@@ -62,11 +57,7 @@ impl PositionalEncoding {
                 got: tokens.dims().to_vec(),
             });
         }
-        let table = if seq == max_len {
-            self.pos_enc.clone()
-        } else {
-            self.pos_enc.clone().narrow(1, 0, seq)
-        };
+        let table = if seq == max_len { self.pos_enc.clone() } else { self.pos_enc.clone().narrow(1, 0, seq) };
         Ok(tokens + table)
     }
 }
@@ -93,10 +84,7 @@ mod tests {
             for (c, w) in cols.iter().zip(row) {
                 let g = got[p * 256 + c];
                 // 1e-5 relative; the tiny absolute term only serves the exact zeros at p = 0.
-                assert!(
-                    (g - w).abs() <= 1e-5 * w.abs() + 1e-9,
-                    "PE[{p},{c}] = {g}, want {w}"
-                );
+                assert!((g - w).abs() <= 1e-5 * w.abs() + 1e-9, "PE[{p},{c}] = {g}, want {w}");
             }
         }
     }
@@ -108,9 +96,7 @@ mod tests {
         assert_eq!(pe.num_params(), 0);
         let bytes = pe.clone().into_record().into_bytes().unwrap();
         let rec = burn::store::ModuleRecord::from_bytes(bytes).unwrap();
-        let loaded = PositionalEncoding::new(5, 8, &dev)
-            .try_load_record(rec)
-            .unwrap();
+        let loaded = PositionalEncoding::new(5, 8, &dev).try_load_record(rec).unwrap();
         let a = pe.pos_enc.try_to_vec_as::<f32>().unwrap();
         assert_eq!(a, loaded.pos_enc.try_to_vec_as::<f32>().unwrap());
     }

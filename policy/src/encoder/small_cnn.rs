@@ -4,9 +4,10 @@
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Dropout, DropoutConfig, GroupNorm, GroupNormConfig, PaddingConfig2d};
-use burn::tensor::activation::silu;
 use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Tensor};
+
+use super::ops::{group_norm, swish};
 
 /// One stage: Conv 3×3 stride 2 (padding 1) → GroupNorm → SiLU.
 #[derive(Module, Debug)]
@@ -46,23 +47,17 @@ impl SmallCnn {
                     .with_bias(false)
                     .init(device);
                 c_in = c_out;
-                let norm = GroupNormConfig::new(c_out / features_per_group.max(1), c_out)
-                    .with_epsilon(1e-5)
-                    .init(device);
+                let norm =
+                    GroupNormConfig::new(c_out / features_per_group.max(1), c_out).with_epsilon(1e-5).init(device);
                 SmallCnnStage { conv, norm }
             })
             .collect();
-        Self {
-            stages,
-            dropout: DropoutConfig::new(dropout).init(),
-        }
+        Self { stages, dropout: DropoutConfig::new(dropout).init() }
     }
 
     /// Width of the pooled feature vector: the last stage's channel count.
     pub fn feature_dim(&self) -> usize {
-        self.stages
-            .last()
-            .map_or(0, |stage| stage.conv.weight.dims()[0])
+        self.stages.last().map_or(0, |stage| stage.conv.weight.dims()[0])
     }
 
     /// Pooled features.
@@ -74,7 +69,7 @@ impl SmallCnn {
     pub fn forward(&self, input: Tensor<4>) -> Tensor<2> {
         let mut x = input;
         for stage in &self.stages {
-            x = silu(stage.norm.forward(stage.conv.forward(x)));
+            x = swish(group_norm(&stage.norm, stage.conv.forward(x)));
         }
         let pooled = adaptive_avg_pool2d(x, [1, 1]);
         let [n, c, _, _] = pooled.dims();
@@ -98,9 +93,7 @@ mod tests {
         let out = cnn.forward(Tensor::ones([2, 3, 96, 96], &dev));
         assert_eq!(out.dims(), [2, 128]);
         // 96 → 48 → 24 → 12 → 6: check one intermediate map as well.
-        let first = cnn.stages[0]
-            .conv
-            .forward(Tensor::ones([1, 3, 96, 96], &dev));
+        let first = cnn.stages[0].conv.forward(Tensor::ones([1, 3, 96, 96], &dev));
         assert_eq!(first.dims(), [1, 16, 48, 48]);
     }
 

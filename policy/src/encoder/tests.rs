@@ -12,15 +12,9 @@ use crate::config::PolicyConfig;
 const F: usize = 4;
 
 fn max_diff(a: &Tensor<2>, b: &Tensor<2>) -> f32 {
-    let (a, b) = (
-        a.try_to_vec_as::<f32>().unwrap(),
-        b.try_to_vec_as::<f32>().unwrap(),
-    );
+    let (a, b) = (a.try_to_vec_as::<f32>().unwrap(), b.try_to_vec_as::<f32>().unwrap());
     assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
+    a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
 
 fn images(b: usize, c: usize, side: usize, dev: &Device) -> Tensor<4> {
@@ -53,13 +47,7 @@ fn small_preset_has_625_360_params_and_the_right_output_shape() {
     let enc = small(&dev);
     // Backbones 97,680 + 98,112, projections 2 × 16,512, transformer 2 × 198,272.
     assert_eq!(enc.num_params(), 625_360);
-    let c = enc
-        .try_forward(
-            images(2, 3 * F, 96, &dev),
-            images(2, 3, 96, &dev),
-            mask(&[0.0, 1.0], &dev),
-        )
-        .unwrap();
+    let c = enc.try_forward(images(2, 3 * F, 96, &dev), images(2, 3, 96, &dev), mask(&[0.0, 1.0], &dev)).unwrap();
     assert_eq!(c.dims(), [2, 128]);
 }
 
@@ -72,8 +60,7 @@ struct Paths {
 
 impl ModuleVisitor for Paths {
     fn enter_module(&mut self, name: &str, container_type: &str) {
-        self.stack
-            .push((!container_type.starts_with("Enum:")).then(|| name.to_string()));
+        self.stack.push((!container_type.starts_with("Enum:")).then(|| name.to_string()));
     }
     fn exit_module(&mut self, _: &str, _: &str) {
         self.stack.pop();
@@ -97,11 +84,7 @@ fn torch_name(path: &str, shape: &[usize]) -> (String, String) {
             other => other,
         };
         let named = i > 0 && i < last && p.parse::<usize>().is_err();
-        key.push(if backbone && named {
-            format!("_{p}")
-        } else {
-            p.to_string()
-        });
+        key.push(if backbone && named { format!("_{p}") } else { p.to_string() });
     }
     let mut key = key.join(".");
     key = key.replace("self_attn.in_proj.weight", "self_attn.in_proj_weight");
@@ -136,10 +119,7 @@ fn every_parameter_maps_onto_the_official_state_dict() {
     theirs.sort();
     let missing: Vec<_> = theirs.iter().filter(|k| !ours.contains(k)).collect();
     let extra: Vec<_> = ours.iter().filter(|k| !theirs.contains(k)).collect();
-    assert!(
-        missing.is_empty() && extra.is_empty(),
-        "missing {missing:?}\nextra {extra:?}"
-    );
+    assert!(missing.is_empty() && extra.is_empty(), "missing {missing:?}\nextra {extra:?}");
     assert_eq!(ours.len(), 474);
 }
 
@@ -149,18 +129,12 @@ fn a_masked_goal_has_no_influence_and_an_unmasked_one_has() {
     let enc = small(&dev);
     let obs = images(2, 3 * F, 64, &dev);
     let (g1, g2) = (images(2, 3, 64, &dev), images(2, 3, 64, &dev));
-    let c = |g: &Tensor<4>, m: &[f32]| {
-        enc.try_forward(obs.clone(), g.clone(), mask(m, &dev))
-            .unwrap()
-    };
+    let c = |g: &Tensor<4>, m: &[f32]| enc.try_forward(obs.clone(), g.clone(), mask(m, &dev)).unwrap();
     assert_eq!(max_diff(&c(&g1, &[1.0, 1.0]), &c(&g2, &[1.0, 1.0])), 0.0);
     assert!(max_diff(&c(&g1, &[0.0, 0.0]), &c(&g2, &[0.0, 0.0])) > 1e-4);
     // Mixed batch: sample 1 (masked) is unaffected, sample 0 moves.
     let (a, b) = (c(&g1, &[0.0, 1.0]), c(&g2, &[0.0, 1.0]));
-    assert_eq!(
-        max_diff(&a.clone().narrow(0, 1, 1), &b.clone().narrow(0, 1, 1)),
-        0.0
-    );
+    assert_eq!(max_diff(&a.clone().narrow(0, 1, 1), &b.clone().narrow(0, 1, 1)), 0.0);
     assert!(max_diff(&a.narrow(0, 0, 1), &b.narrow(0, 0, 1)) > 1e-4);
 }
 
@@ -174,20 +148,11 @@ fn forward_is_the_composition_of_the_pieces() {
     let direct = enc.forward(obs.clone(), goal.clone(), m.clone());
 
     // Per-frame tokens as deployment caches them: one frame at a time.
-    let frames: Vec<Tensor<3>> = (0..F)
-        .map(|i| {
-            enc.encode_frames(obs.clone().narrow(1, 3 * i, 3))
-                .unsqueeze_dim(1)
-        })
-        .collect();
+    let frames: Vec<Tensor<3>> =
+        (0..F).map(|i| enc.encode_frames(obs.clone().narrow(1, 3 * i, 3)).unsqueeze_dim(1)).collect();
     let obs_tokens = Tensor::cat(frames, 1);
     let batched = enc.encode_obs(obs.clone());
-    assert!(
-        max_diff(
-            &obs_tokens.clone().reshape([3, -1]),
-            &batched.reshape([3, -1])
-        ) < 1e-6
-    );
+    assert!(max_diff(&obs_tokens.clone().reshape([3, -1]), &batched.reshape([3, -1])) < 1e-6);
     let current = obs.clone().narrow(1, 3 * (F - 1), 3);
     let goal_token = enc.encode_goal(current, goal);
     let composed = enc.fuse(obs_tokens.clone(), goal_token, m);
@@ -201,11 +166,7 @@ fn forward_is_the_composition_of_the_pieces() {
 fn the_plain_api_panics_with_the_shape_error() {
     let dev = Device::flex();
     let enc = small(&dev);
-    enc.forward(
-        images(1, 9, 32, &dev),
-        images(1, 3, 32, &dev),
-        mask(&[0.0], &dev),
-    );
+    enc.forward(images(1, 9, 32, &dev), images(1, 3, 32, &dev), mask(&[0.0], &dev));
 }
 
 #[test]
@@ -214,22 +175,12 @@ fn all_masked_skips_the_goal_branch_with_the_same_output() {
     let enc = small(&dev);
     let (obs, goal) = (images(2, 3 * F, 64, &dev), images(2, 3, 64, &dev));
     let tokens = enc.try_encode_obs(obs.clone()).unwrap();
-    let goal_token = enc
-        .try_encode_goal(obs.clone().narrow(1, 3 * (F - 1), 3), goal.clone())
-        .unwrap();
+    let goal_token = enc.try_encode_goal(obs.clone().narrow(1, 3 * (F - 1), 3), goal.clone()).unwrap();
     // The full path (goal token present but padded) computed by hand through the pieces.
     let full = Tensor::cat(vec![tokens.clone(), goal_token.unsqueeze_dim(1)], 1);
     let full = enc.positional_encoding.forward(full).unwrap();
-    let pad = Tensor::<2, Bool>::from_data(
-        TensorData::new([false, false, false, false, true].repeat(2), [2, 5]),
-        &dev,
-    );
-    let out = enc
-        .sa_encoder
-        .forward(full, Some(pad))
-        .narrow(1, 0, F)
-        .mean_dim(1)
-        .reshape([2, 128]);
+    let pad = Tensor::<2, Bool>::from_data(TensorData::new([false, false, false, false, true].repeat(2), [2, 5]), &dev);
+    let out = enc.sa_encoder.forward(full, Some(pad)).narrow(1, 0, F).mean_dim(1).reshape([2, 128]);
     let skipped = enc.try_forward_masked(obs.clone()).unwrap();
     assert!(max_diff(&out, &skipped) < 1e-5);
     let via_forward = enc.try_forward(obs, goal, mask(&[1.0, 1.0], &dev)).unwrap();
@@ -242,27 +193,13 @@ fn pooling_is_the_mean_over_unmasked_tokens() {
     let enc = small(&dev);
     let tokens = Tensor::<3>::random([2, F, 128], Distribution::Normal(0.0, 1.0), &dev);
     let goal = Tensor::<2>::random([2, 128], Distribution::Normal(0.0, 1.0), &dev);
-    let c = enc
-        .try_fuse(tokens.clone(), goal.clone(), mask(&[0.0, 1.0], &dev))
-        .unwrap();
-    let all = enc
-        .positional_encoding
-        .forward(Tensor::cat(vec![tokens, goal.unsqueeze_dim(1)], 1))
-        .unwrap();
+    let c = enc.try_fuse(tokens.clone(), goal.clone(), mask(&[0.0, 1.0], &dev)).unwrap();
+    let all = enc.positional_encoding.forward(Tensor::cat(vec![tokens, goal.unsqueeze_dim(1)], 1)).unwrap();
     let pad = Tensor::<2, Bool>::from_data(
-        TensorData::new(
-            vec![
-                false, false, false, false, false, false, false, false, false, true,
-            ],
-            [2, 5],
-        ),
+        TensorData::new(vec![false, false, false, false, false, false, false, false, false, true], [2, 5]),
         &dev,
     );
-    let out = enc
-        .sa_encoder
-        .forward(all, Some(pad))
-        .try_to_vec_as::<f32>()
-        .unwrap();
+    let out = enc.sa_encoder.forward(all, Some(pad)).try_to_vec_as::<f32>().unwrap();
     let c = c.try_to_vec_as::<f32>().unwrap();
     for (b, kept) in [(0usize, 5usize), (1, 4)] {
         for j in 0..128 {
@@ -279,23 +216,16 @@ fn dropout_and_drop_connect_only_in_autodiff_training() {
     let reference = PolicyConfig::reference().encoder;
     let mut drop_connect_only = reference.clone();
     drop_connect_only.dropout = 0.0;
-    drop_connect_only.backbone = crate::config::BackboneConfig::EfficientNetB0 {
-        dropout: 0.0,
-        drop_connect: 0.2,
-    };
+    drop_connect_only.backbone = crate::config::BackboneConfig::EfficientNetB0 { dropout: 0.0, drop_connect: 0.2 };
     for config in [reference, drop_connect_only] {
         let plain = Device::flex();
         let enc = config.init(F, &plain);
         let obs = images(2, 3 * F, 32, &plain);
         let (goal, m) = (images(2, 3, 32, &plain), mask(&[0.0, 0.0], &plain));
         let run = |enc: &VisionEncoder, obs: &Tensor<4>, goal: &Tensor<4>, m: &Tensor<1>| {
-            enc.try_forward(obs.clone(), goal.clone(), m.clone())
-                .unwrap()
+            enc.try_forward(obs.clone(), goal.clone(), m.clone()).unwrap()
         };
-        assert_eq!(
-            max_diff(&run(&enc, &obs, &goal, &m), &run(&enc, &obs, &goal, &m)),
-            0.0
-        );
+        assert_eq!(max_diff(&run(&enc, &obs, &goal, &m), &run(&enc, &obs, &goal, &m)), 0.0);
 
         // Same weights and inputs on autodiff (`to_device` alone would keep them plain).
         let enc = enc.train();
@@ -314,17 +244,9 @@ fn dropout_and_drop_connect_only_in_autodiff_training() {
 fn gradients_reach_both_backbones() {
     let train = Device::flex().autodiff();
     let enc = small(&train);
-    let c = enc
-        .try_forward(
-            images(2, 3 * F, 32, &train),
-            images(2, 3, 32, &train),
-            mask(&[0.0, 1.0], &train),
-        )
-        .unwrap();
+    let c = enc.try_forward(images(2, 3 * F, 32, &train), images(2, 3, 32, &train), mask(&[0.0, 1.0], &train)).unwrap();
     let grads = c.sum().backward();
-    let Backbone::SmallCnn(goal) = &enc.goal_encoder else {
-        panic!("small preset")
-    };
+    let Backbone::SmallCnn(goal) = &enc.goal_encoder else { panic!("small preset") };
     let g = goal.stages[0].conv.weight.grad(&grads).unwrap();
     assert!(g.abs().sum().into_scalar::<f32>() > 0.0);
 }
@@ -333,21 +255,12 @@ fn gradients_reach_both_backbones() {
 fn a_saved_record_loads_into_a_fresh_encoder() {
     let dev = Device::flex();
     let enc = small(&dev);
-    let (obs, goal, m) = (
-        images(1, 3 * F, 32, &dev),
-        images(1, 3, 32, &dev),
-        mask(&[0.0], &dev),
-    );
-    let want = enc
-        .try_forward(obs.clone(), goal.clone(), m.clone())
-        .unwrap();
+    let (obs, goal, m) = (images(1, 3 * F, 32, &dev), images(1, 3, 32, &dev), mask(&[0.0], &dev));
+    let want = enc.try_forward(obs.clone(), goal.clone(), m.clone()).unwrap();
     let bytes = enc.into_record().into_bytes().unwrap();
     let record = burn::store::ModuleRecord::from_bytes(bytes).unwrap();
     let loaded = small(&dev).try_load_record(record).unwrap();
-    assert_eq!(
-        max_diff(&want, &loaded.try_forward(obs, goal, m).unwrap()),
-        0.0
-    );
+    assert_eq!(max_diff(&want, &loaded.try_forward(obs, goal, m).unwrap()), 0.0);
 }
 
 #[test]
@@ -356,38 +269,14 @@ fn bad_shapes_are_errors_not_panics() {
     let enc = small(&dev);
     let is_shape = |r: crate::Result<Tensor<2>>| matches!(r, Err(PolicyError::Shape { .. }));
     let (obs, goal) = (images(2, 3 * F, 32, &dev), images(2, 3, 32, &dev));
-    assert!(is_shape(enc.try_forward(
-        images(2, 9, 32, &dev),
-        goal.clone(),
-        mask(&[0.0, 0.0], &dev)
-    )));
-    assert!(is_shape(enc.try_forward(
-        obs.clone(),
-        images(1, 3, 32, &dev),
-        mask(&[0.0, 0.0], &dev)
-    )));
-    assert!(is_shape(enc.try_forward(
-        obs.clone(),
-        goal.clone(),
-        mask(&[0.0], &dev)
-    )));
-    assert!(is_shape(enc.try_forward_masked(images(
-        2,
-        3 * F + 1,
-        32,
-        &dev
-    ))));
+    assert!(is_shape(enc.try_forward(images(2, 9, 32, &dev), goal.clone(), mask(&[0.0, 0.0], &dev))));
+    assert!(is_shape(enc.try_forward(obs.clone(), images(1, 3, 32, &dev), mask(&[0.0, 0.0], &dev))));
+    assert!(is_shape(enc.try_forward(obs.clone(), goal.clone(), mask(&[0.0], &dev))));
+    assert!(is_shape(enc.try_forward_masked(images(2, 3 * F + 1, 32, &dev))));
     assert!(is_shape(enc.try_encode_frames(images(2, 6, 32, &dev))));
-    assert!(is_shape(enc.try_encode_goal(
-        images(2, 3, 32, &dev),
-        images(2, 3, 16, &dev)
-    )));
+    assert!(is_shape(enc.try_encode_goal(images(2, 3, 32, &dev), images(2, 3, 16, &dev))));
     let tokens = Tensor::<3>::zeros([2, F + 1, 128], &dev);
-    assert!(is_shape(enc.try_fuse(
-        tokens,
-        Tensor::zeros([2, 128], &dev),
-        mask(&[0.0, 0.0], &dev)
-    )));
+    assert!(is_shape(enc.try_fuse(tokens, Tensor::zeros([2, 128], &dev), mask(&[0.0, 0.0], &dev))));
     assert!(PolicyConfig::reference().encoder.try_init(0, &dev).is_err());
 }
 
@@ -411,11 +300,7 @@ fn timing_reference_b1() {
         runs.sort_by(f64::total_cmp);
         eprintln!("{name}: median {:.1} ms, min {:.1} ms", runs[7], runs[0]);
     };
-    time("forward, goal used", &|| {
-        enc.forward(obs.clone(), goal.clone(), mask(&[0.0], &dev))
-    });
-    time("forward, goal masked", &|| {
-        enc.forward(obs.clone(), goal.clone(), mask(&[1.0], &dev))
-    });
+    time("forward, goal used", &|| enc.forward(obs.clone(), goal.clone(), mask(&[0.0], &dev)));
+    time("forward, goal masked", &|| enc.forward(obs.clone(), goal.clone(), mask(&[1.0], &dev)));
     time("one frame", &|| enc.encode_frames(goal.clone()));
 }

@@ -38,16 +38,9 @@ impl SelfAttention {
         let h = self.num_heads;
         let head = d / h;
         let qkv = self.in_proj.forward(input);
-        let split = |i: usize| {
-            qkv.clone()
-                .narrow(2, i * d, d)
-                .reshape([b, s, h, head])
-                .swap_dims(1, 2)
-        };
+        let split = |i: usize| qkv.clone().narrow(2, i * d, d).reshape([b, s, h, head]).swap_dims(1, 2);
         let (q, k, v) = (split(0), split(1), split(2));
-        let mut scores = q
-            .mul_scalar(1.0 / (head as f64).sqrt())
-            .matmul(k.swap_dims(2, 3));
+        let mut scores = q.mul_scalar(1.0 / (head as f64).sqrt()).matmul(k.swap_dims(2, 3));
         if let Some(mask) = key_mask {
             // −∞ (as PyTorch does) gives masked keys an exact zero weight, so a masked token's
             // content cannot leak into the others, not even by rounding.
@@ -84,19 +77,9 @@ pub struct TransformerLayer {
 impl TransformerLayer {
     /// A layer of width `d_model` with `num_heads` heads, feed-forward width `d_ff` and
     /// `dropout` everywhere PyTorch puts it.
-    pub fn new(
-        d_model: usize,
-        num_heads: usize,
-        d_ff: usize,
-        dropout: f64,
-        device: &Device,
-    ) -> Self {
+    pub fn new(d_model: usize, num_heads: usize, d_ff: usize, dropout: f64, device: &Device) -> Self {
         let linear = |i: usize, o: usize| LinearConfig::new(i, o).init(device);
-        let norm = || {
-            LayerNormConfig::new(d_model)
-                .with_epsilon(1e-5)
-                .init(device)
-        };
+        let norm = || LayerNormConfig::new(d_model).with_epsilon(1e-5).init(device);
         let drop = || DropoutConfig::new(dropout).init();
         Self {
             self_attn: SelfAttention {
@@ -123,9 +106,7 @@ impl TransformerLayer {
     /// - key_mask: `[B, 1, 1, S]`, `true` = masked key
     /// - output: `[B, S, d]`
     pub fn forward(&self, input: Tensor<3>, key_mask: Option<&Tensor<4, Bool>>) -> Tensor<3> {
-        let attn = self
-            .self_attn
-            .forward(self.norm1.forward(input.clone()), key_mask);
+        let attn = self.self_attn.forward(self.norm1.forward(input.clone()), key_mask);
         let x = input + self.dropout1.forward(attn);
         let ff = gelu(self.linear1.forward(self.norm2.forward(x.clone())));
         let ff = self.linear2.forward(self.dropout.forward(ff));
@@ -150,9 +131,8 @@ impl TransformerEncoder {
         dropout: f64,
         device: &Device,
     ) -> Self {
-        let layers = (0..num_layers)
-            .map(|_| TransformerLayer::new(d_model, num_heads, d_ff, dropout, device))
-            .collect();
+        let layers =
+            (0..num_layers).map(|_| TransformerLayer::new(d_model, num_heads, d_ff, dropout, device)).collect();
         Self { layers }
     }
 
@@ -168,9 +148,7 @@ impl TransformerEncoder {
             let [b, s] = m.dims();
             m.reshape([b, 1, 1, s])
         });
-        self.layers
-            .iter()
-            .fold(input, |x, layer| layer.forward(x, key_mask.as_ref()))
+        self.layers.iter().fold(input, |x, layer| layer.forward(x, key_mask.as_ref()))
     }
 }
 
@@ -194,42 +172,19 @@ mod tests {
         let attn = TransformerLayer::new(2, 1, 4, 0.0, &dev).self_attn;
         let x: Vec<f32> = vec![0.3, -1.2, 0.8, 0.5, -0.4, 2.0];
         let input = Tensor::<3>::from_data(TensorData::new(x.clone(), [1, 3, 2]), &dev);
-        let mask = Tensor::<4, Bool>::from_data(
-            TensorData::new(vec![false, false, true], [1, 1, 1, 3]),
-            &dev,
-        );
-        let got = attn
-            .forward(input, Some(&mask))
-            .try_to_vec_as::<f32>()
-            .unwrap();
+        let mask = Tensor::<4, Bool>::from_data(TensorData::new(vec![false, false, true], [1, 1, 1, 3]), &dev);
+        let got = attn.forward(input, Some(&mask)).try_to_vec_as::<f32>().unwrap();
 
         let w = attn.in_proj.weight.val().try_to_vec_as::<f32>().unwrap(); // [2, 6]
-        let bias = attn
-            .in_proj
-            .bias
-            .as_ref()
-            .unwrap()
-            .val()
-            .try_to_vec_as::<f32>()
-            .unwrap();
+        let bias = attn.in_proj.bias.as_ref().unwrap().val().try_to_vec_as::<f32>().unwrap();
         let proj = |t: usize, col: usize| bias[col] + x[2 * t] * w[col] + x[2 * t + 1] * w[6 + col];
         let wo = attn.out_proj.weight.val().try_to_vec_as::<f32>().unwrap();
-        let bo = attn
-            .out_proj
-            .bias
-            .as_ref()
-            .unwrap()
-            .val()
-            .try_to_vec_as::<f32>()
-            .unwrap();
+        let bo = attn.out_proj.bias.as_ref().unwrap().val().try_to_vec_as::<f32>().unwrap();
         for t in 0..3 {
-            let score =
-                |j: usize| (proj(t, 0) * proj(j, 2) + proj(t, 1) * proj(j, 3)) / 2f32.sqrt();
+            let score = |j: usize| (proj(t, 0) * proj(j, 2) + proj(t, 1) * proj(j, 3)) / 2f32.sqrt();
             let e: Vec<f32> = (0..2).map(|j| score(j).exp()).collect();
             let z = e[0] + e[1];
-            let ctx: Vec<f32> = (0..2)
-                .map(|c| (e[0] * proj(0, 4 + c) + e[1] * proj(1, 4 + c)) / z)
-                .collect();
+            let ctx: Vec<f32> = (0..2).map(|c| (e[0] * proj(0, 4 + c) + e[1] * proj(1, 4 + c)) / z).collect();
             for o in 0..2 {
                 let want = bo[o] + ctx[0] * wo[o] + ctx[1] * wo[2 + o];
                 assert!((got[2 * t + o] - want).abs() < 1e-5, "token {t} out {o}");
@@ -241,18 +196,10 @@ mod tests {
     fn dropout_only_on_autodiff() {
         let enc = TransformerEncoder::new(1, 8, 2, 16, 0.5, &Device::flex());
         let x = Tensor::<3>::random([2, 3, 8], Distribution::Default, &Device::flex());
-        assert_eq!(
-            enc.forward(x.clone(), None).to_data(),
-            enc.forward(x.clone(), None).to_data()
-        );
+        assert_eq!(enc.forward(x.clone(), None).to_data(), enc.forward(x.clone(), None).to_data());
         // `to_device(&flex().autodiff())` keeps a plain tensor plain (the devices even compare
         // equal); `train()` / `autodiff()` are what enable autodiff.
-        assert!(
-            !x.clone()
-                .to_device(&Device::flex().autodiff())
-                .device()
-                .is_autodiff()
-        );
+        assert!(!x.clone().to_device(&Device::flex().autodiff()).device().is_autodiff());
         let (enc, x) = (enc.train(), x.autodiff());
         assert!(x.device().is_autodiff());
         let a = enc.forward(x.clone(), None).try_to_vec_as::<f32>().unwrap();
