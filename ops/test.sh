@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 
 # Python is only the independent reader/writer that proves our files interoperate.
 python3 -m pip install --quiet --disable-pip-version-check \
-  "mcap==1.6.0" "mcap-ros2-support==0.6.0" "numpy<3" 2>&1 | tail -n 3 || {
+  "mcap==1.6.0" "mcap-ros2-support==0.6.0" "numpy==2.4.6" 2>&1 | tail -n 3 || {
   echo "pip install failed: the MCAP/ROS 2 interop tests need mcap, mcap-ros2-support and numpy" >&2
   exit 1
 }

@@ -1,7 +1,7 @@
 //! Policy benchmark: medians for the rows the official PyTorch code was measured on (spec §9),
 //! for the `reference` and `small` presets on the flex backend with 2 rayon threads.
 //!
-//! `cargo bench -p navifleet-policy --bench policy [-- --quick] [-- --preset small]`
+//! `cargo bench -p navifleet-policy --bench policy [-- --quick] [-- --preset small] [-- --only <substring>]`
 //! Prints a Markdown table (median and p90 over the timed runs, after warm-up).
 
 use std::time::{Duration, Instant};
@@ -47,7 +47,8 @@ fn images(b: usize, ch: usize, cfg: &PolicyConfig, device: &Device) -> Tensor<4>
     Tensor::random([b, ch, h, w], Distribution::Normal(0.0, 1.0), device)
 }
 
-fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, rows: &mut Vec<Row>) {
+fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Option<&str>, rows: &mut Vec<Row>) {
+    let want = |work: &str| filter.is_none_or(|f| work.contains(f));
     let device = Device::flex();
     let budget = Duration::from_secs_f64(if quick { 1.0 } else { 4.0 });
     let (warm, min) = if quick { (1, 3) } else { (3, 10) };
@@ -84,13 +85,18 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, rows: &mut V
                 drop(ctx.c.into_data());
             }
         };
-        push(format!("encoder B={b}"), time(encode, warm, min, 200, budget));
+        if want(&format!("encoder B={b}")) {
+            push(format!("encoder B={b}"), time(encode, warm, min, 200, budget));
+        }
         let masked = || {
             if let Ok(ctx) = policy.encode_masked(obs.clone()) {
                 drop(ctx.c.into_data());
             }
         };
-        push(format!("encoder B={b}, goal masked (goal backbone skipped)"), time(masked, warm, min, 200, budget));
+        let work = format!("encoder B={b}, goal masked (goal backbone skipped)");
+        if want(&work) {
+            push(work, time(masked, warm, min, 200, budget));
+        }
     }
 
     let Ok(c) = policy.encode(images(1, f3, &cfg, &device), images(1, 3, &cfg, &device), Tensor::ones([1], &device)) else { return };
@@ -98,10 +104,12 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, rows: &mut V
     let x = Tensor::<3>::random([1, cfg.len_traj_pred, 2], Distribution::Normal(0.0, 1.0), &device);
     let cond = unet.precompute_cond(c.c.clone());
     let ts = Tensor::<1>::full([1], 100.0, &device);
-    push(
-        "one denoiser call B=1".to_string(),
-        time(|| drop(unet.forward_with_cond(x.clone(), ts.clone(), &cond).into_data()), warm, min, 500, budget),
-    );
+    if want("one denoiser call B=1") {
+        push(
+            "one denoiser call B=1".to_string(),
+            time(|| drop(unet.forward_with_cond(x.clone(), ts.clone(), &cond).into_data()), warm, min, 500, budget),
+        );
+    }
 
     let mut generate = |b: usize, n: usize, k: usize, method: Method, rng: &mut StdRng| {
         let mut p = policy.clone();
@@ -130,11 +138,21 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, rows: &mut V
     };
     for b in [1usize, 8] {
         for k in [1usize, 4, 7, 10] {
-            push(format!("generate gaussian B={b} k={k}"), generate(b, 1, k, Method::Bridge, &mut rng));
+            let work = format!("generate gaussian B={b} k={k}");
+            if want(&work) {
+                push(work, generate(b, 1, k, Method::Bridge, &mut rng));
+            }
         }
     }
-    push("1 context × 8 samples k=10".to_string(), generate(1, 8, 10, Method::Bridge, &mut rng));
-    push("NoMaD DDPM B=1 k=10".to_string(), generate(1, 1, 10, Method::Ddpm, &mut rng));
+    if want("1 context × 8 samples k=10") {
+        push("1 context × 8 samples k=10".to_string(), generate(1, 8, 10, Method::Bridge, &mut rng));
+    }
+    if want("NoMaD DDPM B=1 k=10") {
+        push("NoMaD DDPM B=1 k=10".to_string(), generate(1, 1, 10, Method::Ddpm, &mut rng));
+    }
+    if !want("train step B=32 (fwd + bwd + AdamW)") {
+        return;
+    }
 
     // One training step at B=32: forward + backward + AdamW.
     let tdev = Device::flex().autodiff();
@@ -174,6 +192,8 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "--quick");
     let only = args.iter().position(|a| a == "--preset").and_then(|i| args.get(i + 1)).cloned();
+    // `--only <substring>`: run just the rows whose name contains it.
+    let filter = args.iter().position(|a| a == "--only").and_then(|i| args.get(i + 1)).cloned();
     if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(2).build_global() {
         eprintln!("rayon pool: {e}");
     }
@@ -182,7 +202,7 @@ fn main() {
         if only.as_deref().is_some_and(|o| o != name) {
             continue;
         }
-        bench_preset(name, cfg, quick, &mut rows);
+        bench_preset(name, cfg, quick, filter.as_deref(), &mut rows);
     }
     println!("\n| preset | work | median ms | p90 ms | runs |\n|---|---|---|---|---|");
     for r in &rows {

@@ -148,8 +148,17 @@ mod tests {
     #[test]
     fn reference_param_counts() {
         let device = Device::flex();
-        assert_eq!(DistanceHead::init(256, &device).num_params(), 17_505);
-        assert_eq!(StatesHead::init(256, 5, 8, &device).num_params(), 17_845);
+        let dist = DistanceHead::init(256, &device);
+        let states = StatesHead::init(256, 5, 8, &device);
+        assert_eq!(dist.num_params(), 17_505);
+        assert_eq!(states.num_params(), 17_845);
+        // Official `network.{0,2,4}.weight` shapes (torch [out, in]): ours are the transposes.
+        let torch = |last: usize| [[64, 256], [16, 64], [last, 16]];
+        for (head, last) in [(&dist.network, 1), (&states.network, 21)] {
+            for (layer, [o, i]) in head.iter().zip(torch(last)) {
+                assert_eq!(layer.weight.dims(), [i, o]);
+            }
+        }
     }
 
     #[test]

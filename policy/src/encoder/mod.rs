@@ -20,6 +20,8 @@ mod backbone;
 mod efficientnet;
 mod forward;
 mod ops;
+#[cfg(test)]
+mod perf;
 mod pos_encoding;
 mod small_cnn;
 #[cfg(test)]

@@ -5,9 +5,10 @@
 //! same functions with fewer and cheaper passes (about 1.8× and 3× faster on a
 //! `[4, 96, 48, 48]` map) and stay differentiable, so training uses them too.
 
-use burn::nn::GroupNorm;
+use burn::nn::{GroupNorm, PaddingConfig2d};
 use burn::nn::conv::Conv2d;
-use burn::tensor::Tensor;
+use burn::tensor::{Int, Tensor, TensorData};
+use burn::tensor::module::layer_norm;
 
 /// `x · sigmoid(x)` as `x / (1 + exp(−x))`.
 ///
@@ -43,6 +44,66 @@ pub(crate) fn group_norm(gn: &GroupNorm, x: Tensor<4>) -> Tensor<4> {
         }
         _ => centred * scale,
     }
+}
+
+/// `GroupNorm` as Burn's fused `layer_norm` over each (sample, group) row, then the
+/// per-channel affine.
+pub(crate) fn group_norm_ln(gn: &GroupNorm, x: Tensor<4>) -> Tensor<4> {
+    let [n, c, h, w] = x.dims();
+    let g = gn.num_groups;
+    let rest = c / g * h * w;
+    let ones = Tensor::<1>::ones([rest], &x.device());
+    let normed = layer_norm(x.reshape([n * g, rest]), ones, None, gn.epsilon).reshape([n, c, h, w]);
+    match (&gn.gamma, &gn.beta) {
+        (Some(gamma), Some(beta)) => normed * gamma.val().reshape([1, c, 1, 1]) + beta.val().reshape([1, c, 1, 1]),
+        _ => normed,
+    }
+}
+
+/// A depthwise conv on a small map as one dense per-channel matrix product: every output pixel
+/// of channel c is a linear function of the input plane of channel c, `y_c = x_c · M_c`, with
+/// `M_c[i, o]` the weight that links input pixel i to output pixel o (zero where none does).
+/// `M` is gathered from the weights (plus a zero column) through a constant index table.
+pub(crate) fn depthwise_dense(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [n, c, h, w] = x.dims();
+    let [kh, kw] = conv.kernel_size;
+    let [sh, sw] = conv.stride;
+    let [dh, dw] = conv.dilation;
+    let (top, left, bottom, right) = match conv.padding {
+        PaddingConfig2d::Explicit(top, left, bottom, right) => (top, left, bottom, right),
+        PaddingConfig2d::Valid => (0, 0, 0, 0),
+        PaddingConfig2d::Same => return conv.forward(x),
+    };
+    let ho = (h + top + bottom - dh * (kh - 1) - 1) / sh + 1;
+    let wo = (w + left + right - dw * (kw - 1) - 1) / sw + 1;
+    let taps = kh * kw;
+    let (hw_in, hw_out) = (h * w, ho * wo);
+    let mut index = vec![taps as i64; hw_in * hw_out];
+    for oy in 0..ho {
+        for ox in 0..wo {
+            for ky in 0..kh {
+                for kx in 0..kw {
+                    let iy = (oy * sh + ky * dh) as isize - top as isize;
+                    let ix = (ox * sw + kx * dw) as isize - left as isize;
+                    if (0..h as isize).contains(&iy) && (0..w as isize).contains(&ix) {
+                        let i = iy as usize * w + ix as usize;
+                        index[i * hw_out + oy * wo + ox] = (ky * kw + kx) as i64;
+                    }
+                }
+            }
+        }
+    }
+    let device = x.device();
+    let index = Tensor::<1, Int>::from_data(TensorData::new(index, [hw_in * hw_out]), &device);
+    let weights = conv.weight.val().reshape([c, taps]);
+    let weights = Tensor::cat(vec![weights, Tensor::zeros([c, 1], &device)], 1);
+    let m = weights.select(1, index).reshape([c, hw_in, hw_out]);
+    let y = x.reshape([n, c, hw_in]).swap_dims(0, 1).matmul(m).swap_dims(0, 1);
+    let y = match &conv.bias {
+        Some(bias) => y + bias.val().reshape([1, c, 1]),
+        None => y,
+    };
+    y.reshape([n, c, ho, wo])
 }
 
 /// A 1×1, stride-1, unpadded, ungrouped conv as one batched matmul `W · x[n]` on the NCHW

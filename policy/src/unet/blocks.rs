@@ -48,7 +48,7 @@ impl SinusoidalPosEmb {
         Self { dim }
     }
 
-    /// The `half = dim/2` frequencies `f_j`, rounded as PyTorch's f32 computation rounds them.
+    /// The `half = dim/2` frequencies `f_j`, formed in f32 the way PyTorch forms them.
     pub fn frequencies(&self) -> Vec<f32> {
         let half = self.dim / 2;
         let step = -((10000.0f64).ln() / (half.max(2) - 1) as f64) as f32;

@@ -58,6 +58,8 @@ mod blocks;
 mod conv;
 mod film;
 #[cfg(test)]
+mod parity_tests;
+#[cfg(test)]
 mod tests;
 
 pub use blocks::{Conv1dBlock, DiffusionStepEncoder, Downsample1d, FinalConv, ResBlock, SinusoidalPosEmb, Upsample1d};
