@@ -100,7 +100,7 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
     }
 
     let Ok(c) = policy.encode(images(1, f3, &cfg, &device), images(1, 3, &cfg, &device), Tensor::ones([1], &device)) else { return };
-    let unet = &policy.model.noise_pred_net;
+    let unet = &policy.model().noise_pred_net;
     let x = Tensor::<3>::random([1, cfg.len_traj_pred, 2], Distribution::Normal(0.0, 1.0), &device);
     let cond = unet.precompute_cond(c.c.clone());
     let ts = Tensor::<1>::full([1], 100.0, &device);
@@ -112,8 +112,11 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
     }
 
     let mut generate = |b: usize, n: usize, k: usize, method: Method, rng: &mut StdRng| {
-        let mut p = policy.clone();
-        p.config.method = method;
+        let mut pc = cfg.clone();
+        pc.method = method;
+        let Ok(p) = Policy::new(pc, policy.model().clone(), None) else {
+            return (f64::NAN, f64::NAN, 0);
+        };
         let obs = images(b, f3, &cfg, &device);
         let goal = images(b, 3, &cfg, &device);
         let mask = Tensor::<1>::zeros([b], &device);

@@ -163,7 +163,7 @@ mod tests {
         assert_eq!(side.config, cfg);
         let c = Tensor::<2>::ones([2, cfg.encoder.encoding_size], &Device::flex());
         let a = train.valid().to_device(&Device::flex()).distance(c.clone());
-        let b = policy.model.distance(c);
+        let b = policy.model().distance(c);
         let d: f32 = (a - b).abs().max().into_scalar();
         assert!(d < 1e-5, "outputs differ by {d}");
         let _ = fs::remove_dir_all(&dir);

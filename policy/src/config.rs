@@ -431,7 +431,7 @@ impl EncoderConfig {
                 if channels.is_empty() || channels.len() > 8 {
                     return Err(PolicyError::config("encoder.backbone.channels", "needs 1..=8 stages"));
                 }
-                if *features_per_group == 0 || channels.iter().any(|c| *c == 0 || c % features_per_group != 0) {
+                if *features_per_group == 0 || channels.iter().any(|c| *c == 0 || !c.is_multiple_of(*features_per_group)) {
                     return Err(PolicyError::config(
                         "encoder.backbone.channels",
                         "every stage width must be a positive multiple of features_per_group",
@@ -440,13 +440,13 @@ impl EncoderConfig {
                 check_prob("encoder.backbone.dropout", *dropout)?;
             }
         }
-        if self.encoding_size == 0 || self.num_heads == 0 || self.encoding_size % self.num_heads != 0 {
+        if self.encoding_size == 0 || self.num_heads == 0 || !self.encoding_size.is_multiple_of(self.num_heads) {
             return Err(PolicyError::config(
                 "encoder.encoding_size",
                 "must be a positive multiple of num_heads",
             ));
         }
-        if self.encoding_size % 2 != 0 {
+        if !self.encoding_size.is_multiple_of(2) {
             return Err(PolicyError::config("encoder.encoding_size", "must be even (sinusoidal encoding)"));
         }
         if self.num_layers == 0 || self.num_layers > 32 {
@@ -465,7 +465,7 @@ impl UnetConfig {
         if self.down_dims.len() < 2 || self.down_dims.len() > 5 {
             return Err(PolicyError::config("unet.down_dims", "needs 2..=5 levels"));
         }
-        if self.down_dims.iter().any(|d| *d == 0 || d % self.n_groups.max(1) != 0) {
+        if self.down_dims.iter().any(|d| *d == 0 || !d.is_multiple_of(self.n_groups.max(1))) {
             return Err(PolicyError::config("unet.down_dims", "every width must be a positive multiple of n_groups"));
         }
         if self.n_groups == 0 {
@@ -473,16 +473,16 @@ impl UnetConfig {
         }
         // Each level but the last halves the horizon; the up path must land on the same length.
         let downs = self.down_dims.len() - 1;
-        if len_traj_pred % (1 << downs) != 0 {
+        if !len_traj_pred.is_multiple_of(1 << downs) {
             return Err(PolicyError::config(
                 "unet.down_dims",
                 format!("len_traj_pred {len_traj_pred} must be divisible by 2^{downs}"),
             ));
         }
-        if self.diffusion_step_embed_dim < 4 || self.diffusion_step_embed_dim % 2 != 0 {
+        if self.diffusion_step_embed_dim < 4 || !self.diffusion_step_embed_dim.is_multiple_of(2) {
             return Err(PolicyError::config("unet.diffusion_step_embed_dim", "must be even and at least 4"));
         }
-        if self.kernel_size % 2 == 0 {
+        if self.kernel_size.is_multiple_of(2) {
             return Err(PolicyError::config("unet.kernel_size", "must be odd"));
         }
         Ok(())
@@ -564,7 +564,7 @@ impl RulePriorConfig {
         if self.class_num == 0 || self.angle_ranges.len() != self.class_num {
             return Err(PolicyError::config("prior.rule.angle_ranges", "needs exactly class_num bins"));
         }
-        if self.angle_ranges.iter().any(|[lo, hi]| !(lo < hi) || *lo < 0.0 || *hi > 360.0) {
+        if self.angle_ranges.iter().any(|[lo, hi]| lo >= hi || lo.is_nan() || hi.is_nan() || *lo < 0.0 || *hi > 360.0) {
             return Err(PolicyError::config("prior.rule.angle_ranges", "each bin must be [lo, hi) within [0, 360]"));
         }
         let ok = |v: f64| v.is_finite() && v >= 0.0;

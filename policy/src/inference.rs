@@ -2,6 +2,8 @@
 //! action chunks with a chosen prior and k steps (the UNet batched over samples), and predict
 //! temporal distances to candidate goal images for topological localisation.
 
+use std::sync::{Arc, Mutex};
+
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use rand::Rng;
@@ -14,19 +16,22 @@ use crate::model::{NaviBridge, cvae_condition};
 use crate::prior::cvae::Cvae;
 use crate::prior::normal;
 use crate::prior::rule::RulePrior;
-use crate::unet::UnetCond;
+use crate::unet::TimeFilmCache;
 
-/// A loaded policy on an inference device.
+/// Cached noise-level halves of the UNet's FiLM vectors; bounded because a caller could sweep
+/// arbitrarily many step counts.
+const MAX_CACHED_NOISE_LEVELS: usize = 512;
+
+/// A loaded policy on an inference device. The weights are immutable once wrapped (the noise-level
+/// cache is only valid for the weights it was computed with); build a new `Policy` to swap them.
 #[derive(Debug, Clone)]
 pub struct Policy {
-    /// The model configuration (shapes, bridge constants, action stats).
-    pub config: PolicyConfig,
-    /// The network.
-    pub model: NaviBridge,
-    /// The CVAE prior, when the checkpoint has one.
-    pub cvae: Option<Cvae>,
-    /// Where the weights live.
+    config: PolicyConfig,
+    model: NaviBridge,
+    cvae: Option<Cvae>,
     device: Device,
+    /// σ-only FiLM halves, shared by clones of this policy (same weights).
+    time_films: Arc<Mutex<TimeFilmCache>>,
 }
 
 /// The encoder's output for a batch of observations, reused by every generation call.
@@ -75,7 +80,23 @@ impl Policy {
             model,
             cvae,
             device,
+            time_films: Arc::new(Mutex::new(TimeFilmCache::new())),
         })
+    }
+
+    /// The model configuration (shapes, bridge constants, action statistics).
+    pub fn config(&self) -> &PolicyConfig {
+        &self.config
+    }
+
+    /// The network.
+    pub fn model(&self) -> &NaviBridge {
+        &self.model
+    }
+
+    /// The CVAE prior, when the checkpoint has one.
+    pub fn cvae(&self) -> Option<&Cvae> {
+        self.cvae.as_ref()
     }
 
     /// The device the weights live on.
@@ -169,7 +190,19 @@ impl Policy {
                     let cond = unet.precompute_cond(c);
                     let bridge = VeBridge::new(self.config.bridge.clone());
                     let settings = bridge.sampler_settings(opts.steps);
-                    let mut denoise = |x: Tensor<3>, sigma: f64| bridge_denoise(&bridge, unet, &cond, x, sigma);
+                    let mut films = self.time_films.lock().map_err(|_| {
+                        PolicyError::Unsupported("the noise-level cache was poisoned by a panic".to_string())
+                    })?;
+                    if films.len() > MAX_CACHED_NOISE_LEVELS {
+                        films.clear();
+                    }
+                    let device = self.device();
+                    let mut denoise = |x: Tensor<3>, sigma: f64| {
+                        let s = bridge.scalings(sigma);
+                        let time = films.get(unet, VeBridge::c_noise(sigma), &device);
+                        let f = unet.forward_with_parts(x.clone() * s.c_in, &time, &cond);
+                        x * s.c_skip + f * s.c_out
+                    };
                     let mut noise = HostNoise(&mut *rng);
                     let out = sampler::sample(&settings, &mut denoise, x_end, &mut noise);
                     (out.x, out.nfe)
@@ -200,15 +233,6 @@ impl Policy {
             nfe,
         })
     }
-}
-
-/// The preconditioned bridge denoiser `D = c_skip·x + c_out·F(c_in·x, c_noise, c)`.
-fn bridge_denoise(bridge: &VeBridge, unet: &crate::unet::ConditionalUnet1D, cond: &UnetCond, x: Tensor<3>, sigma: f64) -> Tensor<3> {
-    let s = bridge.scalings(sigma);
-    let rows = x.dims()[0];
-    let c_noise = Tensor::<1>::full([rows], VeBridge::c_noise(sigma), &x.device());
-    let f = unet.forward_with_cond(x.clone() * s.c_in, c_noise, cond);
-    x * s.c_skip + f * s.c_out
 }
 
 /// `[B, D]` → `[B·n, D]`, each row repeated n times consecutively (`repeat_interleave`).

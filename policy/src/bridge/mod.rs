@@ -199,7 +199,9 @@ mod tests {
     fn bridge_marginal_and_loss_match_reference() {
         let dev = Device::flex();
         let b = bridge();
-        let rows: [(f64, [f32; 2], [f32; 2], f64, f64); 6] = [
+        // (σ, μ_t, μ_t + std_t, xs_mse with F = 0, weighted mse)
+        type Row = (f64, [f32; 2], [f32; 2], f64, f64);
+        let rows: [Row; 6] = [
             (0.0, [0.3, -0.2], [0.3, -0.2], 0.0, 0.0),
             (1.0, [0.29, -0.189], [1.28499, 0.805987], 0.0423964, 0.211982),
             (2.5, [0.2375, -0.13125], [2.65811, 2.28936], 0.0612963, 0.254993),
