@@ -55,13 +55,7 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
     let f3 = 3 * cfg.num_frames();
     let mut push = |work: String, (median_ms, p90_ms, runs): (f64, f64, usize)| {
         println!("{name:>9} | {work:<48} | {median_ms:>9.2} ms (p90 {p90_ms:.2}, n={runs})");
-        rows.push(Row {
-            preset: name,
-            work,
-            median_ms,
-            p90_ms,
-            runs,
-        });
+        rows.push(Row { preset: name, work, median_ms, p90_ms, runs });
     };
     let model = match cfg.init_model(&device) {
         Ok(m) => m,
@@ -99,7 +93,10 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
         }
     }
 
-    let Ok(c) = policy.encode(images(1, f3, &cfg, &device), images(1, 3, &cfg, &device), Tensor::ones([1], &device)) else { return };
+    let Ok(c) = policy.encode(images(1, f3, &cfg, &device), images(1, 3, &cfg, &device), Tensor::ones([1], &device))
+    else {
+        return;
+    };
     let unet = &policy.model().noise_pred_net;
     let x = Tensor::<3>::random([1, cfg.len_traj_pred, 2], Distribution::Normal(0.0, 1.0), &device);
     let cond = unet.precompute_cond(c.c.clone());
@@ -120,11 +117,7 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
         let obs = images(b, f3, &cfg, &device);
         let goal = images(b, 3, &cfg, &device);
         let mask = Tensor::<1>::zeros([b], &device);
-        let opts = GenerateOptions {
-            prior: PriorKind::Gaussian,
-            steps: k,
-            num_samples: n,
-        };
+        let opts = GenerateOptions { prior: PriorKind::Gaussian, steps: k, num_samples: n };
         time(
             || {
                 if let Ok(ctx) = p.encode(obs.clone(), goal.clone(), mask.clone())

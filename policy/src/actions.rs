@@ -22,10 +22,7 @@ pub struct ActionStats {
 impl ActionStats {
     /// The reference's `data_config.yaml` stats: min [-2.5, -4], max [5, 4].
     pub fn reference() -> Self {
-        Self {
-            min: [-2.5, -4.0],
-            max: [5.0, 4.0],
-        }
+        Self { min: [-2.5, -4.0], max: [5.0, 4.0] }
     }
 
     /// Checks that each max exceeds its min and both are finite.
@@ -64,9 +61,7 @@ impl ActionStats {
             .flat_map(|p| {
                 let d = [p[0] - prev[0], p[1] - prev[1]];
                 prev = [p[0], p[1]];
-                [0, 1].map(|k| {
-                    (2.0 * (f64::from(d[k]) - self.min[k]) / (self.max[k] - self.min[k]) - 1.0) as f32
-                })
+                [0, 1].map(|k| (2.0 * (f64::from(d[k]) - self.min[k]) / (self.max[k] - self.min[k]) - 1.0) as f32)
             })
             .collect()
     }
@@ -144,8 +139,10 @@ mod tests {
     }
 
     fn close(a: Tensor<3>, b: &[f32]) {
-        a.into_data()
-            .assert_approx_eq::<f32>(&TensorData::new(b.to_vec(), [1, 8, 2]), Tolerance::relative(1e-5).set_absolute(1e-6));
+        a.into_data().assert_approx_eq::<f32>(
+            &TensorData::new(b.to_vec(), [1, 8, 2]),
+            Tolerance::relative(1e-5).set_absolute(1e-6),
+        );
     }
 
     fn close_slice(a: &[f32], b: &[f32]) {
@@ -172,10 +169,7 @@ mod tests {
 
     #[test]
     fn bad_stats_are_refused() {
-        let s = ActionStats {
-            min: [0.0, 0.0],
-            max: [1.0, f64::NAN],
-        };
+        let s = ActionStats { min: [0.0, 0.0], max: [1.0, f64::NAN] };
         assert!(s.validate().is_err());
     }
 }

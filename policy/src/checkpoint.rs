@@ -47,10 +47,7 @@ pub struct PolicySidecar {
 impl PolicySidecar {
     /// Parses and checks a sidecar.
     pub fn from_json(bytes: &[u8], path: &Path) -> Result<Self> {
-        let err = |reason: String| PolicyError::Sidecar {
-            path: path.to_path_buf(),
-            reason,
-        };
+        let err = |reason: String| PolicyError::Sidecar { path: path.to_path_buf(), reason };
         let s: Self = serde_json::from_slice(bytes).map_err(|e| err(e.to_string()))?;
         if s.format_version != FORMAT_VERSION {
             return Err(err(format!(
@@ -79,11 +76,7 @@ pub fn module_from_bytes<M: ModuleSnapshot>(mut module: M, bytes: Vec<u8>) -> Re
         return Err(PolicyError::TensorMismatch {
             missing: res.missing.into_iter().map(|(p, _)| p).collect(),
             unexpected: res.unused,
-            detail: if res.errors.is_empty() {
-                String::new()
-            } else {
-                format!("; errors: {:?}", res.errors)
-            },
+            detail: if res.errors.is_empty() { String::new() } else { format!("; errors: {:?}", res.errors) },
         });
     }
     Ok(module)
@@ -91,10 +84,7 @@ pub fn module_from_bytes<M: ModuleSnapshot>(mut module: M, bytes: Vec<u8>) -> Re
 
 /// Writes `bytes` to `path` atomically: temp file in the same directory, fsync, rename, fsync dir.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let io = |source: std::io::Error| PolicyError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
+    let io = |source: std::io::Error| PolicyError::Io { path: path.to_path_buf(), source };
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let tmp: PathBuf = dir.join(format!(".{name}.tmp-{}", std::process::id()));
@@ -108,21 +98,20 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// Saves a policy directory: `model.safetensors`, optional `cvae.safetensors`, `policy.json`
 /// (written last, so a directory with a sidecar is complete).
-pub fn save_policy(dir: &Path, config: &PolicyConfig, prior: PriorKind, model: &NaviBridge, cvae: Option<&Cvae>) -> Result<()> {
-    fs::create_dir_all(dir).map_err(|source| PolicyError::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
+pub fn save_policy(
+    dir: &Path,
+    config: &PolicyConfig,
+    prior: PriorKind,
+    model: &NaviBridge,
+    cvae: Option<&Cvae>,
+) -> Result<()> {
+    fs::create_dir_all(dir).map_err(|source| PolicyError::Io { path: dir.to_path_buf(), source })?;
     write_atomic(&dir.join(MODEL_FILE), &module_to_bytes(model)?)?;
     if let Some(c) = cvae {
         write_atomic(&dir.join(CVAE_FILE), &module_to_bytes(c)?)?;
     }
-    let sidecar = PolicySidecar {
-        format_version: FORMAT_VERSION,
-        config: config.clone(),
-        prior,
-        has_cvae: cvae.is_some(),
-    };
+    let sidecar =
+        PolicySidecar { format_version: FORMAT_VERSION, config: config.clone(), prior, has_cvae: cvae.is_some() };
     let json = serde_json::to_vec_pretty(&sidecar).map_err(|e| PolicyError::Store(e.to_string()))?;
     write_atomic(&dir.join(SIDECAR_FILE), &json)
 }

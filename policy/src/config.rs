@@ -284,10 +284,7 @@ impl PolicyConfig {
             len_traj_pred: 8,
             method: Method::Bridge,
             encoder: EncoderConfig {
-                backbone: BackboneConfig::EfficientNetB0 {
-                    dropout: 0.2,
-                    drop_connect: 0.2,
-                },
+                backbone: BackboneConfig::EfficientNetB0 { dropout: 0.2, drop_connect: 0.2 },
                 encoding_size: 256,
                 num_heads: 4,
                 num_layers: 4,
@@ -302,10 +299,7 @@ impl PolicyConfig {
                 cond_predict_scale: false,
             },
             bridge: BridgeConfig::reference(),
-            ddpm: DdpmConfig {
-                num_train_timesteps: 10,
-                clip_sample: true,
-            },
+            ddpm: DdpmConfig { num_train_timesteps: 10, clip_sample: true },
             prior: PriorConfig {
                 kind: PriorKind::Gaussian,
                 rule: RulePriorConfig::reference(),
@@ -320,10 +314,7 @@ impl PolicyConfig {
                 },
             },
             action_stats: ActionStats::reference(),
-            loss: LossConfig {
-                alpha: 1e-4,
-                max_dist_cat: 20,
-            },
+            loss: LossConfig { alpha: 1e-4, max_dist_cat: 20 },
         }
     }
 
@@ -332,11 +323,7 @@ impl PolicyConfig {
     pub fn small() -> Self {
         let mut c = Self::reference();
         c.encoder = EncoderConfig {
-            backbone: BackboneConfig::SmallCnn {
-                channels: vec![16, 32, 64, 128],
-                features_per_group: 8,
-                dropout: 0.1,
-            },
+            backbone: BackboneConfig::SmallCnn { channels: vec![16, 32, 64, 128], features_per_group: 8, dropout: 0.1 },
             encoding_size: 128,
             num_heads: 4,
             num_layers: 2,
@@ -416,22 +403,17 @@ impl EncoderConfig {
     /// Checks the encoder fields.
     pub fn validate(&self) -> Result<()> {
         match &self.backbone {
-            BackboneConfig::EfficientNetB0 {
-                dropout,
-                drop_connect,
-            } => {
+            BackboneConfig::EfficientNetB0 { dropout, drop_connect } => {
                 check_prob("encoder.backbone.dropout", *dropout)?;
                 check_prob("encoder.backbone.drop_connect", *drop_connect)?;
             }
-            BackboneConfig::SmallCnn {
-                channels,
-                features_per_group,
-                dropout,
-            } => {
+            BackboneConfig::SmallCnn { channels, features_per_group, dropout } => {
                 if channels.is_empty() || channels.len() > 8 {
                     return Err(PolicyError::config("encoder.backbone.channels", "needs 1..=8 stages"));
                 }
-                if *features_per_group == 0 || channels.iter().any(|c| *c == 0 || !c.is_multiple_of(*features_per_group)) {
+                if *features_per_group == 0
+                    || channels.iter().any(|c| *c == 0 || !c.is_multiple_of(*features_per_group))
+                {
                     return Err(PolicyError::config(
                         "encoder.backbone.channels",
                         "every stage width must be a positive multiple of features_per_group",
@@ -441,10 +423,7 @@ impl EncoderConfig {
             }
         }
         if self.encoding_size == 0 || self.num_heads == 0 || !self.encoding_size.is_multiple_of(self.num_heads) {
-            return Err(PolicyError::config(
-                "encoder.encoding_size",
-                "must be a positive multiple of num_heads",
-            ));
+            return Err(PolicyError::config("encoder.encoding_size", "must be a positive multiple of num_heads"));
         }
         if !self.encoding_size.is_multiple_of(2) {
             return Err(PolicyError::config("encoder.encoding_size", "must be even (sinusoidal encoding)"));

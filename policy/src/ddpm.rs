@@ -42,12 +42,7 @@ impl DdpmScheduler {
                 acc
             })
             .collect();
-        Self {
-            betas,
-            alphas,
-            alphas_cumprod,
-            clip_sample,
-        }
+        Self { betas, alphas, alphas_cumprod, clip_sample }
     }
 
     /// Number of training timesteps N.
@@ -143,9 +138,7 @@ mod tests {
         );
         close(
             &s.alphas_cumprod,
-            &[
-                0.972093, 0.898706, 0.786911, 0.647478, 0.493844, 0.34081, 0.203121, 0.0940456, 0.0240917, 2.40914e-05,
-            ],
+            &[0.972093, 0.898706, 0.786911, 0.647478, 0.493844, 0.34081, 0.203121, 0.0940456, 0.0240917, 2.40914e-05],
         );
         assert_eq!(s.timesteps(10), vec![9, 8, 7, 6, 5, 4, 3, 2, 1, 0]);
         assert_eq!(s.timesteps(7), vec![9, 8, 7, 6, 5, 4, 3, 2, 1, 0]);

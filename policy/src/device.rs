@@ -21,10 +21,7 @@ pub enum DeviceSpec {
 impl std::str::FromStr for DeviceSpec {
     type Err = PolicyError;
     fn from_str(s: &str) -> Result<Self> {
-        let bad = |reason: &str| PolicyError::Device {
-            spec: s.to_string(),
-            reason: reason.to_string(),
-        };
+        let bad = |reason: &str| PolicyError::Device { spec: s.to_string(), reason: reason.to_string() };
         let index = |rest: Option<&str>| -> Result<usize> {
             match rest {
                 None => Ok(0),
@@ -59,8 +56,7 @@ impl DeviceSpec {
             #[allow(unreachable_patterns)]
             other => Err(PolicyError::Device {
                 spec: format!("{other:?}"),
-                reason: "this build does not include that backend (rebuild with --features tch or cuda)"
-                    .to_string(),
+                reason: "this build does not include that backend (rebuild with --features tch or cuda)".to_string(),
             }),
         }
     }

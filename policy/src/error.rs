@@ -71,9 +71,6 @@ pub type Result<T, E = PolicyError> = std::result::Result<T, E>;
 impl PolicyError {
     /// Shorthand for [`PolicyError::InvalidConfig`].
     pub fn config(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self::InvalidConfig {
-            field: field.into(),
-            reason: reason.into(),
-        }
+        Self::InvalidConfig { field: field.into(), reason: reason.into() }
     }
 }

@@ -75,13 +75,7 @@ impl Policy {
             .into_iter()
             .next()
             .ok_or_else(|| PolicyError::Unsupported("the model has no tensors".to_string()))?;
-        Ok(Self {
-            config,
-            model,
-            cvae,
-            device,
-            time_films: Arc::new(Mutex::new(TimeFilmCache::new())),
-        })
+        Ok(Self { config, model, cvae, device, time_films: Arc::new(Mutex::new(TimeFilmCache::new())) })
     }
 
     /// The model configuration (shapes, bridge constants, action statistics).
@@ -164,9 +158,10 @@ impl Policy {
                 rule.sample_tensor(repeat_rows(out.probs, num_samples), repeat_rows3(out.coords, num_samples), rng)
             }
             PriorKind::Cvae => {
-                let cvae = self.cvae.as_ref().ok_or_else(|| {
-                    PolicyError::Unsupported("this checkpoint has no CVAE prior".to_string())
-                })?;
+                let cvae = self
+                    .cvae
+                    .as_ref()
+                    .ok_or_else(|| PolicyError::Unsupported("this checkpoint has no CVAE prior".to_string()))?;
                 let cond = cvae_condition(self.config.prior.cvae.condition, &ctx.obs, &ctx.c);
                 let z = normal([rows, cvae.latent_dim()], rng, &device);
                 cvae.sample(repeat_rows(cond, num_samples), z)
@@ -227,11 +222,7 @@ impl Policy {
             }
         };
         let waypoints = self.config.action_stats.unnormalize(ndeltas.clone());
-        Ok(Generated {
-            ndeltas,
-            waypoints,
-            nfe,
-        })
+        Ok(Generated { ndeltas, waypoints, nfe })
     }
 }
 
@@ -253,7 +244,5 @@ fn repeat_rows3(x: Tensor<3>, n: usize) -> Tensor<3> {
 }
 
 fn read_vec(t: Tensor<1>) -> Result<Vec<f32>> {
-    t.into_data()
-        .try_into_vec::<f32>()
-        .map_err(|e| PolicyError::Unsupported(format!("cannot read tensor: {e:?}")))
+    t.into_data().try_into_vec::<f32>().map_err(|e| PolicyError::Unsupported(format!("cannot read tensor: {e:?}")))
 }

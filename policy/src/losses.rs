@@ -47,9 +47,7 @@ pub fn training_loss(
     let [b, t, _] = batch.actions.dims();
     let mask: Vec<f32> = (0..b).map(|_| f32::from(u8::from(rng.random_bool(goal_mask_prob)))).collect();
     let goal_mask = Tensor::<1>::from_floats(mask.as_slice(), &device);
-    let c = model
-        .vision_encoder
-        .try_forward(batch.obs.clone(), batch.goal.clone(), goal_mask.clone())?;
+    let c = model.vision_encoder.try_forward(batch.obs.clone(), batch.goal.clone(), goal_mask.clone())?;
 
     // Distance: the reference reduces the MSE first, so the mask only rescales (spec §5).
     let dist_mse = (model.distance(c.clone()) - batch.distance.clone()).powi_scalar(2).mean();
@@ -67,7 +65,8 @@ pub fn training_loss(
                     let out = model.states_pred_net.forward(c.clone());
                     let prior = RulePrior::new(config.prior.rule.clone(), config.action_stats)?;
                     let xt = prior.sample_tensor(out.probs.clone().detach(), out.coords.clone().detach(), rng)?;
-                    states_loss = Some(prior.loss(out.logits, out.coords, batch.action_category.clone(), naction.clone())?);
+                    states_loss =
+                        Some(prior.loss(out.logits, out.coords, batch.action_category.clone(), naction.clone())?);
                     xt
                 }
                 PriorKind::Cvae => {
@@ -83,9 +82,7 @@ pub fn training_loss(
             let noise = normal([b, t, 2], rng, &device);
             let unet = &model.noise_pred_net;
             bridge
-                .loss(naction, x_end, noise, &sigmas, batch.action_mask.clone(), |x, cn| {
-                    unet.forward(x, cn, c.clone())
-                })
+                .loss(naction, x_end, noise, &sigmas, batch.action_mask.clone(), |x, cn| unet.forward(x, cn, c.clone()))
                 .loss
         }
         Method::Ddpm => {
@@ -94,9 +91,7 @@ pub fn training_loss(
             let noise = normal([b, t, 2], rng, &device);
             let x_t = sched.add_noise(naction, noise.clone(), &steps);
             let ts: Vec<f32> = steps.iter().map(|s| *s as f32).collect();
-            let eps = model
-                .noise_pred_net
-                .forward(x_t, Tensor::<1>::from_floats(ts.as_slice(), &device), c);
+            let eps = model.noise_pred_net.forward(x_t, Tensor::<1>::from_floats(ts.as_slice(), &device), c);
             let per_sample = (eps - noise).powi_scalar(2).mean_dim(2).mean_dim(1).reshape([b]);
             let m = batch.action_mask.clone();
             (per_sample * m.clone()).mean() / (m.mean() + 0.01)
@@ -110,12 +105,7 @@ pub fn training_loss(
         states = scalar(&s);
         total = total + s;
     }
-    Ok(LossTerms {
-        distance: scalar(&l_dist),
-        action: scalar(&l_action),
-        states,
-        total,
-    })
+    Ok(LossTerms { distance: scalar(&l_dist), action: scalar(&l_action), states, total })
 }
 
 /// The CVAE pre-training loss on a batch (spec §4.3): `rec + β·KL`. With `Context` conditioning

@@ -87,11 +87,7 @@ impl HostBatch {
             if got == want {
                 Ok(())
             } else {
-                Err(PolicyError::Shape {
-                    op: name,
-                    expected: format!("{want} values"),
-                    got: vec![got],
-                })
+                Err(PolicyError::Shape { op: name, expected: format!("{want} values"), got: vec![got] })
             }
         };
         check("HostBatch.actions", self.actions.len(), b * self.len_traj_pred * 2)?;
@@ -119,11 +115,7 @@ mod tests {
         // One 1×1 image per channel value: R = 255, G = 0, B = 128.
         let t = images_to_tensor(&[255, 0, 128], 1, 1, [1, 1], &dev).unwrap();
         let v = t.into_data().try_into_vec::<f32>().unwrap();
-        let want = [
-            (1.0 - 0.485) / 0.229,
-            (0.0 - 0.456) / 0.224,
-            (128.0 / 255.0 - 0.406) / 0.225,
-        ];
+        let want = [(1.0 - 0.485) / 0.229, (0.0 - 0.456) / 0.224, (128.0 / 255.0 - 0.406) / 0.225];
         for (a, b) in v.iter().zip(want) {
             assert!((a - b).abs() < 1e-5, "{v:?}");
         }

@@ -54,9 +54,11 @@ fn cached_fast_path_equals_a_plain_sampler_run() {
     let p = policy(PolicyConfig::small());
     let ctx = context(&p, 1);
     let n = 4;
-    let got = values(p.generate(&ctx, &opts(PriorKind::Gaussian, 10, n), &mut StdRng::seed_from_u64(5)).unwrap().ndeltas);
+    let got =
+        values(p.generate(&ctx, &opts(PriorKind::Gaussian, 10, n), &mut StdRng::seed_from_u64(5)).unwrap().ndeltas);
     // Twice, so the second run is served from the warm noise-level cache.
-    let again = values(p.generate(&ctx, &opts(PriorKind::Gaussian, 10, n), &mut StdRng::seed_from_u64(5)).unwrap().ndeltas);
+    let again =
+        values(p.generate(&ctx, &opts(PriorKind::Gaussian, 10, n), &mut StdRng::seed_from_u64(5)).unwrap().ndeltas);
     assert_eq!(got, again);
 
     let cfg = p.config().clone();

@@ -140,12 +140,7 @@ fn gradients_reach_every_parameter() {
     let grads = GradientsParams::from_grads(terms.total.backward(), &model);
     let mut all = Params::default();
     model.visit(&mut all);
-    let mut check = GradCheck {
-        grads: &grads,
-        missing: 0,
-        zero: 0,
-        total: 0,
-    };
+    let mut check = GradCheck { grads: &grads, missing: 0, zero: 0, total: 0 };
     model.visit(&mut check);
     assert_eq!(check.total, all.0.len());
     assert_eq!(check.missing, 0, "{} of {} parameters got no gradient", check.missing, check.total);

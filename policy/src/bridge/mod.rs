@@ -81,12 +81,12 @@ impl VeBridge {
     /// Draws one training σ per sample with the configured sampler.
     pub fn sample_sigmas(&self, n: usize, rng: &mut impl Rng) -> Vec<f64> {
         match self.config.sigma_sampler {
-            SigmaSampler::Integers { num_timesteps } => (0..n)
-                .map(|_| (rng.random_range(0..num_timesteps) as f64).min(self.config.sigma_max))
-                .collect(),
-            SigmaSampler::Continuous => (0..n)
-                .map(|_| rng.random_range(self.config.sigma_min..self.config.sigma_max))
-                .collect(),
+            SigmaSampler::Integers { num_timesteps } => {
+                (0..n).map(|_| (rng.random_range(0..num_timesteps) as f64).min(self.config.sigma_max)).collect()
+            }
+            SigmaSampler::Continuous => {
+                (0..n).map(|_| rng.random_range(self.config.sigma_min..self.config.sigma_max)).collect()
+            }
         }
     }
 
@@ -219,9 +219,8 @@ mod tests {
             m1.into_data().assert_approx_eq::<f32>(&TensorData::new(mu_std.to_vec(), [1, 1, 2]), tol);
             // F = 0, noise = 0: denoised = c_skip·μ_t; the weighted loss with mask 1 is
             // w·mse / (1 + 0.01).
-            let out = b.loss(x0(), xt(), Tensor::zeros([1, 1, 2], &dev), &[s], Tensor::ones([1], &dev), |x, _| {
-                x.zeros_like()
-            });
+            let out = b
+                .loss(x0(), xt(), Tensor::zeros([1, 1, 2], &dev), &[s], Tensor::ones([1], &dev), |x, _| x.zeros_like());
             let mse = f64::from(out.xs_mse.into_scalar::<f32>());
             assert!(rel(mse, xs_mse) || (mse - xs_mse).abs() < 1e-6, "xs_mse({s}) = {mse}");
             let loss = f64::from(out.loss.into_scalar::<f32>()) * 1.01;

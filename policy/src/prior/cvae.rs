@@ -34,12 +34,7 @@ pub struct Mlp {
 impl Mlp {
     /// `[d_in, d_out]` of each Linear layer. Construction and [`param_count`](Self::param_count)
     /// both use it, so the count cannot drift from the module.
-    pub fn layer_shapes(
-        d_in: usize,
-        hidden: usize,
-        d_out: usize,
-        layers: usize,
-    ) -> Vec<[usize; 2]> {
+    pub fn layer_shapes(d_in: usize, hidden: usize, d_out: usize, layers: usize) -> Vec<[usize; 2]> {
         let mut shapes = vec![[d_in, hidden]];
         shapes.extend((1..layers.max(1)).map(|_| [hidden, hidden]));
         shapes.push([hidden, d_out]);
@@ -48,10 +43,7 @@ impl Mlp {
 
     /// Weights plus biases of an MLP of these dimensions, without building it.
     pub fn param_count(d_in: usize, hidden: usize, d_out: usize, layers: usize) -> usize {
-        Self::layer_shapes(d_in, hidden, d_out, layers)
-            .iter()
-            .map(|[i, o]| i * o + o)
-            .sum()
+        Self::layer_shapes(d_in, hidden, d_out, layers).iter().map(|[i, o]| i * o + o).sum()
     }
 
     /// Builds the MLP with PyTorch's default Linear initialisation (Kaiming-uniform, a = √5).
@@ -126,9 +118,7 @@ impl CvaePriorConfig {
     /// [`CvaeCondition::Pixels`], `encoding_size` for [`CvaeCondition::Context`].
     pub fn condition_dim(&self, policy: &PolicyConfig) -> usize {
         match self.condition {
-            CvaeCondition::Pixels => {
-                3 * (policy.context_size + 1) * policy.image_size[0] * policy.image_size[1]
-            }
+            CvaeCondition::Pixels => 3 * (policy.context_size + 1) * policy.image_size[0] * policy.image_size[1],
             CvaeCondition::Context => policy.encoder.encoding_size,
         }
     }
@@ -144,12 +134,7 @@ impl CvaePriorConfig {
 
     fn io_dims(&self, cond_dim: usize, action_len: usize) -> (usize, usize, usize, usize) {
         let a = 2 * action_len;
-        (
-            cond_dim + a,
-            2 * self.latent_dim,
-            cond_dim + self.latent_dim,
-            a,
-        )
+        (cond_dim + a, 2 * self.latent_dim, cond_dim + self.latent_dim, a)
     }
 }
 
@@ -176,19 +161,10 @@ impl Cvae {
     /// - output: `(μ, std)`, each `[B, latent_dim]`
     pub fn encode(&self, cond: Tensor<2>, naction: Tensor<3>) -> Result<(Tensor<2>, Tensor<2>)> {
         let b = self.check_cond("Cvae::encode(cond)", &cond)?;
-        check_shape(
-            "Cvae::encode(naction)",
-            "[B, T, 2]",
-            &naction.dims(),
-            &[b, self.action_len, 2],
-        )?;
-        let out = self.encoder.forward(Tensor::cat(
-            vec![cond, naction.reshape([b, 2 * self.action_len])],
-            1,
-        ));
+        check_shape("Cvae::encode(naction)", "[B, T, 2]", &naction.dims(), &[b, self.action_len, 2])?;
+        let out = self.encoder.forward(Tensor::cat(vec![cond, naction.reshape([b, 2 * self.action_len])], 1));
         let mu = out.clone().narrow(1, 0, self.latent_dim);
-        let std = softplus(out.narrow(1, self.latent_dim, self.latent_dim), 1.0)
-            .clamp(STD_RANGE.0, STD_RANGE.1);
+        let std = softplus(out.narrow(1, self.latent_dim, self.latent_dim), 1.0).clamp(STD_RANGE.0, STD_RANGE.1);
         Ok((mu, std))
     }
 
@@ -200,16 +176,8 @@ impl Cvae {
     /// - output: `[B, T, 2]` normalised deltas
     pub fn sample(&self, cond: Tensor<2>, z: Tensor<2>) -> Result<Tensor<3>> {
         let b = self.check_cond("Cvae::sample(cond)", &cond)?;
-        check_shape(
-            "Cvae::sample(z)",
-            "[B, latent_dim]",
-            &z.dims(),
-            &[b, self.latent_dim],
-        )?;
-        Ok(self
-            .decoder
-            .forward(Tensor::cat(vec![cond, z], 1))
-            .reshape([b, self.action_len, 2]))
+        check_shape("Cvae::sample(z)", "[B, latent_dim]", &z.dims(), &[b, self.latent_dim])?;
+        Ok(self.decoder.forward(Tensor::cat(vec![cond, z], 1)).reshape([b, self.action_len, 2]))
     }
 
     /// The reference's `get_loss` with the reparameterisation noise passed in (so the caller's
@@ -222,37 +190,18 @@ impl Cvae {
     /// # Shapes
     /// - `cond`: `[B, cond_dim]`; `naction`: `[B, T, 2]`; `eps`: `[B, latent_dim]`
     /// - outputs: `[1]` each
-    pub fn loss(
-        &self,
-        cond: Tensor<2>,
-        naction: Tensor<3>,
-        beta: f64,
-        eps: Tensor<2>,
-    ) -> Result<CvaeLoss> {
+    pub fn loss(&self, cond: Tensor<2>, naction: Tensor<3>, beta: f64, eps: Tensor<2>) -> Result<CvaeLoss> {
         let b = self.check_cond("Cvae::loss(cond)", &cond)?;
-        check_shape(
-            "Cvae::loss(eps)",
-            "[B, latent_dim]",
-            &eps.dims(),
-            &[b, self.latent_dim],
-        )?;
+        check_shape("Cvae::loss(eps)", "[B, latent_dim]", &eps.dims(), &[b, self.latent_dim])?;
         let (mu, std) = self.encode(cond.clone(), naction.clone())?;
         let z = mu.clone() + std.clone() * eps;
-        let rec = (self.sample(cond, z)? - naction)
-            .square()
-            .mean()
-            .mul_scalar(self.rec_weight);
+        let rec = (self.sample(cond, z)? - naction).square().mean().mul_scalar(self.rec_weight);
         let log_prior_std = f64::from((1.0f32 + 1e-9).ln());
         let two = f64::from(2.0f32 + 1e-9);
-        let kl_per_dim = (std.clone().square() + mu.square()).div_scalar(two)
-            - std.add_scalar(1e-9).log()
-            + (log_prior_std - 0.5);
+        let kl_per_dim =
+            (std.clone().square() + mu.square()).div_scalar(two) - std.add_scalar(1e-9).log() + (log_prior_std - 0.5);
         let kl = kl_per_dim.sum_dim(1).mean().mul_scalar(beta);
-        Ok(CvaeLoss {
-            total: rec.clone() + kl.clone(),
-            rec,
-            kl,
-        })
+        Ok(CvaeLoss { total: rec.clone() + kl.clone(), rec, kl })
     }
 
     fn check_cond(&self, op: &'static str, cond: &Tensor<2>) -> Result<usize> {
@@ -279,11 +228,7 @@ pub struct KlSchedule {
 impl KlSchedule {
     /// A fresh schedule (β = 0) with the config's step and cap.
     pub fn new(config: &CvaePriorConfig) -> Self {
-        Self {
-            beta: 0.0,
-            step: config.kl_beta_step,
-            max: config.kl_beta_max,
-        }
+        Self { beta: 0.0, step: config.kl_beta_step, max: config.kl_beta_max }
     }
 
     /// Returns the β for this training call and advances the schedule, as `get_loss` does.

@@ -50,33 +50,19 @@ fn reference_decoder_runs_on_pixels() {
     let cond = normal([2, 110_592], &mut rng, &dev);
     let x = net.sample(cond, normal([2, 64], &mut rng, &dev)).unwrap();
     assert_eq!(x.dims(), [2, 8, 2]);
-    assert!(
-        x.try_into_vec_as::<f32>()
-            .unwrap()
-            .iter()
-            .all(|v| v.is_finite())
-    );
-    eprintln!(
-        "reference cvae decoder: init + one sample in {:?}",
-        t0.elapsed()
-    );
+    assert!(x.try_into_vec_as::<f32>().unwrap().iter().all(|v| v.is_finite()));
+    eprintln!("reference cvae decoder: init + one sample in {:?}", t0.elapsed());
 }
 
 #[test]
 fn parameter_names_parallel_the_reference() {
     let net = small().init(128, 8, &Device::flex());
-    let mut names: Vec<(String, Vec<usize>)> = net
-        .collect(None, None, false)
-        .into_iter()
-        .map(|t| (t.name, t.shape.to_vec()))
-        .collect();
+    let mut names: Vec<(String, Vec<usize>)> =
+        net.collect(None, None, false).into_iter().map(|t| (t.name, t.shape.to_vec())).collect();
     names.sort();
     let mut want = Vec::new();
     for (part, d_in, d_out) in [("encoder", 128 + 16, 32), ("decoder", 128 + 16, 16)] {
-        for (i, shape) in Mlp::layer_shapes(d_in, 256, d_out, 3)
-            .into_iter()
-            .enumerate()
-        {
+        for (i, shape) in Mlp::layer_shapes(d_in, 256, d_out, 3).into_iter().enumerate() {
             want.push((format!("{part}.model.{i}.bias"), vec![shape[1]]));
             want.push((format!("{part}.model.{i}.weight"), shape.to_vec()));
         }
@@ -98,28 +84,14 @@ fn posterior_std_is_clamped_and_shapes_are_checked() {
     assert_eq!(mu.dims(), [4, 16]);
     let s = std.try_into_vec_as::<f32>().unwrap();
     assert!(s.iter().all(|v| (0.01..=10.0).contains(v)), "{s:?}");
-    let x = net
-        .sample(cond.clone(), normal([4, 16], &mut rng, &dev))
-        .unwrap();
+    let x = net.sample(cond.clone(), normal([4, 16], &mut rng, &dev)).unwrap();
     assert_eq!(x.dims(), [4, 8, 2]);
 
     let shape = |e: PolicyError| matches!(e, PolicyError::Shape { .. });
-    assert!(shape(
-        net.sample(cond.clone(), Tensor::zeros([4, 15], &dev))
-            .unwrap_err()
-    ));
-    assert!(shape(
-        net.sample(Tensor::zeros([4, 127], &dev), Tensor::zeros([4, 16], &dev))
-            .unwrap_err()
-    ));
-    assert!(shape(
-        net.encode(cond.clone(), Tensor::zeros([4, 7, 2], &dev))
-            .unwrap_err()
-    ));
-    assert!(shape(
-        net.loss(cond, a, 0.1, Tensor::zeros([3, 16], &dev))
-            .unwrap_err()
-    ));
+    assert!(shape(net.sample(cond.clone(), Tensor::zeros([4, 15], &dev)).unwrap_err()));
+    assert!(shape(net.sample(Tensor::zeros([4, 127], &dev), Tensor::zeros([4, 16], &dev)).unwrap_err()));
+    assert!(shape(net.encode(cond.clone(), Tensor::zeros([4, 7, 2], &dev)).unwrap_err()));
+    assert!(shape(net.loss(cond, a, 0.1, Tensor::zeros([3, 16], &dev)).unwrap_err()));
 }
 
 #[test]
@@ -133,16 +105,8 @@ fn loss_matches_hand_computation() {
     let eps = normal([3, 16], &mut rng, &dev);
     let (mu, std) = net.encode(cond.clone(), a.clone()).unwrap();
     let z = mu.clone() + std.clone() * eps.clone();
-    let rec_want = 10.0
-        * scalar(
-            (net.sample(cond.clone(), z).unwrap() - a.clone())
-                .square()
-                .mean(),
-        );
-    let (m, s) = (
-        mu.try_into_vec_as::<f32>().unwrap(),
-        std.try_into_vec_as::<f32>().unwrap(),
-    );
+    let rec_want = 10.0 * scalar((net.sample(cond.clone(), z).unwrap() - a.clone()).square().mean());
+    let (m, s) = (mu.try_into_vec_as::<f32>().unwrap(), std.try_into_vec_as::<f32>().unwrap());
     let kl_sum: f64 = m
         .iter()
         .zip(&s)
@@ -153,15 +117,8 @@ fn loss_matches_hand_computation() {
         .sum();
     let loss = net.loss(cond, a, 0.05, eps).unwrap();
     let (total, rec, kl) = (scalar(loss.total), scalar(loss.rec), scalar(loss.kl));
-    assert!(
-        (rec - rec_want).abs() < 1e-4 * rec_want.max(1.0),
-        "{rec} vs {rec_want}"
-    );
-    assert!(
-        (kl - 0.05 * kl_sum / 3.0).abs() < 1e-4,
-        "{kl} vs {}",
-        0.05 * kl_sum / 3.0
-    );
+    assert!((rec - rec_want).abs() < 1e-4 * rec_want.max(1.0), "{rec} vs {rec_want}");
+    assert!((kl - 0.05 * kl_sum / 3.0).abs() < 1e-4, "{kl} vs {}", 0.05 * kl_sum / 3.0);
     assert!((total - rec - kl).abs() < 1e-5);
 }
 
@@ -183,30 +140,17 @@ fn kl_schedule_ramps_caps_and_round_trips() {
 #[test]
 fn elu_matches_definition_and_survives_large_inputs() {
     let dev = Device::flex().autodiff();
-    let x = Tensor::<2>::from_data(
-        TensorData::new(vec![-2.0f32, -0.5, 0.0, 0.5, 200.0, -200.0], [1, 6]),
-        &dev,
-    )
-    .require_grad();
+    let x = Tensor::<2>::from_data(TensorData::new(vec![-2.0f32, -0.5, 0.0, 0.5, 200.0, -200.0], [1, 6]), &dev)
+        .require_grad();
     let y = elu(x.clone());
-    let want = [
-        (-2.0f32).exp() - 1.0,
-        (-0.5f32).exp() - 1.0,
-        0.0,
-        0.5,
-        200.0,
-        -1.0,
-    ];
+    let want = [(-2.0f32).exp() - 1.0, (-0.5f32).exp() - 1.0, 0.0, 0.5, 200.0, -1.0];
     for (g, w) in y.clone().try_into_vec_as::<f32>().unwrap().iter().zip(want) {
         assert!((g - w).abs() < 1e-6, "{g} vs {w}");
     }
     let grads = y.sum().backward();
     let g = x.grad(&grads).unwrap().try_into_vec_as::<f32>().unwrap();
     assert!(g.iter().all(|v| v.is_finite()), "{g:?}");
-    assert!(
-        (g[4] - 1.0).abs() < 1e-6 && (g[0] - (-2.0f32).exp()).abs() < 1e-6,
-        "{g:?}"
-    );
+    assert!((g[4] - 1.0).abs() < 1e-6 && (g[0] - (-2.0f32).exp()).abs() < 1e-6, "{g:?}");
 }
 
 #[test]
@@ -218,17 +162,13 @@ fn adamw_training_reduces_the_loss() {
     let mut rng = StdRng::seed_from_u64(42);
     let cond = normal([16, 128], &mut rng, &dev);
     // Targets in the normalised-delta range, like real actions.
-    let a = normal([16, 8, 2], &mut rng, &dev)
-        .mul_scalar(0.5)
-        .clamp(-1.0, 1.0);
+    let a = normal([16, 8, 2], &mut rng, &dev).mul_scalar(0.5).clamp(-1.0, 1.0);
     let mut opt = AdamWConfig::new().init();
     let mut kl = KlSchedule::new(&cfg);
     let mut losses = Vec::new();
     for _ in 0..300 {
         let eps = normal([16, cfg.latent_dim], &mut rng, &dev);
-        let loss = net
-            .loss(cond.clone(), a.clone(), kl.advance(), eps)
-            .unwrap();
+        let loss = net.loss(cond.clone(), a.clone(), kl.advance(), eps).unwrap();
         losses.push(scalar(loss.total.clone().detach()));
         let grads = GradientsParams::from_grads(loss.total.backward(), &net);
         net = opt.step(1e-3, net, grads);
@@ -237,8 +177,5 @@ fn adamw_training_reduces_the_loss() {
     let last = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
     assert!(losses.iter().all(|l| l.is_finite()));
     assert!(last * 5.0 <= first, "loss {first} → {last}");
-    eprintln!(
-        "cvae: loss {first:.4} → {last:.4} in 300 steps, {:?}",
-        t0.elapsed()
-    );
+    eprintln!("cvae: loss {first:.4} → {last:.4} in 300 steps, {:?}", t0.elapsed());
 }

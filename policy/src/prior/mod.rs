@@ -35,9 +35,7 @@ pub use rule::{RulePrior, angle_class, direction_class};
 /// - output: `shape`
 pub fn normal<const D: usize>(shape: [usize; D], rng: &mut impl Rng, device: &Device) -> Tensor<D> {
     let n = shape.iter().product::<usize>();
-    let values: Vec<f32> = (0..n)
-        .map(|_| rng.sample::<f32, _>(StandardNormal))
-        .collect();
+    let values: Vec<f32> = (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
     Tensor::from_data(TensorData::new(values, shape), device)
 }
 
@@ -50,21 +48,8 @@ pub fn gaussian(n: usize, len: usize, rng: &mut impl Rng, device: &Device) -> Te
 }
 
 /// Returns a [`PolicyError::Shape`] unless `got == expected`. `expected` is written for humans.
-pub(crate) fn check_shape(
-    op: &'static str,
-    expected: &str,
-    got: &[usize],
-    want: &[usize],
-) -> Result<()> {
-    if got == want {
-        Ok(())
-    } else {
-        Err(PolicyError::Shape {
-            op,
-            expected: expected.to_string(),
-            got: got.to_vec(),
-        })
-    }
+pub(crate) fn check_shape(op: &'static str, expected: &str, got: &[usize], want: &[usize]) -> Result<()> {
+    if got == want { Ok(()) } else { Err(PolicyError::Shape { op, expected: expected.to_string(), got: got.to_vec() }) }
 }
 
 #[cfg(test)]
@@ -90,11 +75,7 @@ mod tests {
         assert_ne!(va, vc);
         let n = va.len() as f64;
         let mean = va.iter().map(|v| f64::from(*v)).sum::<f64>() / n;
-        let var = va
-            .iter()
-            .map(|v| (f64::from(*v) - mean).powi(2))
-            .sum::<f64>()
-            / n;
+        let var = va.iter().map(|v| (f64::from(*v) - mean).powi(2)).sum::<f64>() / n;
         // 4096 draws: the standard error of the mean is 1/64.
         assert!(mean.abs() < 0.06, "mean {mean}");
         assert!((var - 1.0).abs() < 0.08, "variance {var}");

@@ -75,27 +75,11 @@ impl RulePrior {
     /// if a probability row is not a distribution or a coordinate is not finite (the reference
     /// would raise in `torch.multinomial` or emit NaN), or if a point overflows f32 (only for
     /// coordinates near f32::MAX).
-    pub fn sample(
-        &self,
-        probs: &[f32],
-        coords_last: &[f32],
-        len: usize,
-        rng: &mut impl Rng,
-    ) -> Result<Vec<f32>> {
+    pub fn sample(&self, probs: &[f32], coords_last: &[f32], len: usize, rng: &mut impl Rng) -> Result<Vec<f32>> {
         let c = self.config.class_num;
         let b = coords_last.len() / 2;
-        check_shape(
-            "RulePrior::sample(probs)",
-            "[B, class_num]",
-            &[probs.len()],
-            &[b * c],
-        )?;
-        check_shape(
-            "RulePrior::sample(coords_last)",
-            "[B, 2]",
-            &[coords_last.len()],
-            &[b * 2],
-        )?;
+        check_shape("RulePrior::sample(probs)", "[B, class_num]", &[probs.len()], &[b * c])?;
+        check_shape("RulePrior::sample(coords_last)", "[B, 2]", &[coords_last.len()], &[b * 2])?;
         if len == 0 {
             return Err(PolicyError::Shape {
                 op: "RulePrior::sample",
@@ -132,30 +116,14 @@ impl RulePrior {
     /// - `probs`: `[B, class_num]`
     /// - `coords`: `[B, T, 2]`
     /// - output: `[B, T, 2]`
-    pub fn sample_tensor(
-        &self,
-        probs: Tensor<2>,
-        coords: Tensor<3>,
-        rng: &mut impl Rng,
-    ) -> Result<Tensor<3>> {
+    pub fn sample_tensor(&self, probs: Tensor<2>, coords: Tensor<3>, rng: &mut impl Rng) -> Result<Tensor<3>> {
         let [b, t, two] = coords.dims();
-        check_shape(
-            "RulePrior::sample_tensor(coords)",
-            "[B, T, 2], T ≥ 1",
-            &[b, t, two],
-            &[b, t.max(1), 2],
-        )?;
-        check_shape(
-            "RulePrior::sample_tensor(probs)",
-            "[B, class_num]",
-            &probs.dims(),
-            &[b, self.config.class_num],
-        )?;
+        check_shape("RulePrior::sample_tensor(coords)", "[B, T, 2], T ≥ 1", &[b, t, two], &[b, t.max(1), 2])?;
+        check_shape("RulePrior::sample_tensor(probs)", "[B, class_num]", &probs.dims(), &[b, self.config.class_num])?;
         let device = coords.device();
         let read = |x: Tensor<2>| {
-            x.try_into_vec_as::<f32>().map_err(|e| {
-                PolicyError::Unsupported(format!("rule prior: cannot read tensor: {e:?}"))
-            })
+            x.try_into_vec_as::<f32>()
+                .map_err(|e| PolicyError::Unsupported(format!("rule prior: cannot read tensor: {e:?}")))
         };
         let p = read(probs)?;
         let last = read(coords.narrow(1, t - 1, 1).reshape([b, 2]))?;
@@ -183,36 +151,13 @@ impl RulePrior {
         naction: Tensor<3>,
     ) -> Result<Tensor<1>> {
         let [b, c] = states_logits.dims();
-        check_shape(
-            "RulePrior::loss(states_logits)",
-            "[B, class_num]",
-            &[b, c],
-            &[b, self.config.class_num],
-        )?;
+        check_shape("RulePrior::loss(states_logits)", "[B, class_num]", &[b, c], &[b, self.config.class_num])?;
         let [_, t, _] = naction.dims();
-        check_shape(
-            "RulePrior::loss(naction)",
-            "[B, T, 2]",
-            &naction.dims(),
-            &[b, t, 2],
-        )?;
-        check_shape(
-            "RulePrior::loss(coords)",
-            "[B, T, 2]",
-            &coords.dims(),
-            &[b, t, 2],
-        )?;
-        check_shape(
-            "RulePrior::loss(action_category)",
-            "[B]",
-            &action_category.dims(),
-            &[b],
-        )?;
+        check_shape("RulePrior::loss(naction)", "[B, T, 2]", &naction.dims(), &[b, t, 2])?;
+        check_shape("RulePrior::loss(coords)", "[B, T, 2]", &coords.dims(), &[b, t, 2])?;
+        check_shape("RulePrior::loss(action_category)", "[B]", &action_category.dims(), &[b])?;
         let log_probs = softmax(states_logits, 1).add_scalar(1e-8).log();
-        let nll = log_probs
-            .gather(1, action_category.reshape([b, 1]))
-            .mean()
-            .neg();
+        let nll = log_probs.gather(1, action_category.reshape([b, 1])).mean().neg();
         let mse = (coords - naction).square().mean();
         Ok(nll + mse)
     }
@@ -234,16 +179,8 @@ impl RulePrior {
         // numpy's uniform(low, high) = low + (high − low)·U[0,1), also for low > high. Both of the
         // reference's ranges scale with x_e, so h / x_e is drawn directly (see `positions`).
         let u = rng.random::<f64>();
-        let h_ratio = if end[1] >= 0.0 {
-            1.0 + u
-        } else {
-            0.25 + 0.125 * u
-        };
-        Ok(RuleDraw {
-            category,
-            end,
-            h_ratio,
-        })
+        let h_ratio = if end[1] >= 0.0 { 1.0 + u } else { 0.25 + 0.125 * u };
+        Ok(RuleDraw { category, end, h_ratio })
     }
 
     /// Spec §4.2 steps 7–8: `len` points of the parabola through (0, 0) and the end point, in
@@ -262,11 +199,7 @@ impl RulePrior {
             .flat_map(|i| {
                 let t = i as f64 / steps;
                 let (x, y) = (x_e * t, y_e * (t * (t - 2.0 * r) / (1.0 - 2.0 * r)));
-                let p = if self.config.fixed_axes {
-                    [x, y]
-                } else {
-                    [y, x]
-                };
+                let p = if self.config.fixed_axes { [x, y] } else { [y, x] };
                 p.map(|v| v as f32)
             })
             .collect()
@@ -310,15 +243,8 @@ pub fn direction_class(last_waypoint: [f32; 2], angle_ranges: &[[f64; 2]]) -> us
 /// angle that rounds to 360.0, or NaN), the last class, because the reference returns its leaked
 /// loop variable. Returns 0 for empty `angle_ranges`.
 pub fn angle_class(theta_deg: f64, angle_ranges: &[[f64; 2]]) -> usize {
-    let theta = if theta_deg < 0.0 {
-        theta_deg + 360.0
-    } else {
-        theta_deg
-    };
-    angle_ranges
-        .iter()
-        .position(|[lo, hi]| *lo <= theta && theta < *hi)
-        .unwrap_or(angle_ranges.len().saturating_sub(1))
+    let theta = if theta_deg < 0.0 { theta_deg + 360.0 } else { theta_deg };
+    angle_ranges.iter().position(|[lo, hi]| *lo <= theta && theta < *hi).unwrap_or(angle_ranges.len().saturating_sub(1))
 }
 
 #[cfg(test)]

@@ -24,9 +24,7 @@ fn one_hot(class: usize) -> Vec<f32> {
 fn end_points(p: &RulePrior, class: usize, n: usize) -> Vec<[f32; 2]> {
     let probs: Vec<f32> = (0..n).flat_map(|_| one_hot(class)).collect();
     let coords: Vec<f32> = (0..n).flat_map(|_| [6.0, 8.0]).collect();
-    let nd = p
-        .sample(&probs, &coords, LEN, &mut StdRng::seed_from_u64(11))
-        .unwrap();
+    let nd = p.sample(&probs, &coords, LEN, &mut StdRng::seed_from_u64(11)).unwrap();
     let stats = ActionStats::reference();
     nd.chunks_exact(LEN * 2)
         .map(|row| {
@@ -63,20 +61,14 @@ fn points_lie_on_the_reference_parabola() {
                 let want = if fixed_axes { [x, y] } else { [y, x] };
                 for d in 0..2 {
                     let tol = 1e-4 * (1.0 + want[d].abs());
-                    assert!(
-                        (f64::from(pt[d]) - want[d]).abs() < tol,
-                        "{draw:?} point {j}: {pt:?} vs {want:?}"
-                    );
+                    assert!((f64::from(pt[d]) - want[d]).abs() < tol, "{draw:?} point {j}: {pt:?} vs {want:?}");
                 }
             }
             let first = [pos[0], pos[1]];
             let last = [pos[2 * LEN - 2], pos[2 * LEN - 1]];
             assert_eq!(first, [0.0, 0.0]);
             let end = if fixed_axes { [x_e, y_e] } else { [y_e, x_e] };
-            assert!(
-                (f64::from(last[0]) - end[0]).abs() < 1e-5
-                    && (f64::from(last[1]) - end[1]).abs() < 1e-5
-            );
+            assert!((f64::from(last[0]) - end[0]).abs() < 1e-5 && (f64::from(last[1]) - end[1]).abs() < 1e-5);
         }
     }
 }
@@ -86,16 +78,10 @@ fn first_delta_is_the_origin() {
     let p = prior(false);
     let probs: Vec<f32> = (0..32).flat_map(|_| [0.2f32; 5]).collect();
     let coords: Vec<f32> = (0..32).flat_map(|i| [0.1 * i as f32, -0.3]).collect();
-    let nd = p
-        .sample(&probs, &coords, LEN, &mut StdRng::seed_from_u64(1))
-        .unwrap();
+    let nd = p.sample(&probs, &coords, LEN, &mut StdRng::seed_from_u64(1)).unwrap();
     assert_eq!(nd.len(), 32 * LEN * 2);
     for row in nd.chunks_exact(LEN * 2) {
-        assert!(
-            (row[0] + 1.0 / 3.0).abs() < 1e-6 && row[1].abs() < 1e-6,
-            "{:?}",
-            &row[..2]
-        );
+        assert!((row[0] + 1.0 / 3.0).abs() < 1e-6 && row[1].abs() < 1e-6, "{:?}", &row[..2]);
     }
     assert!(nd.iter().all(|v| v.is_finite()));
 }
@@ -103,32 +89,20 @@ fn first_delta_is_the_origin() {
 #[test]
 fn swap_turns_left_into_straight_ahead() {
     for end in end_points(&prior(false), 1, 50) {
-        assert!(
-            end[0] > 0.0 && angle_deg(end).abs() < 20.0,
-            "class 1 with the swap: {end:?}"
-        );
+        assert!(end[0] > 0.0 && angle_deg(end).abs() < 20.0, "class 1 with the swap: {end:?}");
     }
     for end in end_points(&prior(true), 1, 50) {
-        assert!(
-            end[1] > 0.0 && (angle_deg(end) - 90.0).abs() < 20.0,
-            "class 1, fixed axes: {end:?}"
-        );
+        assert!(end[1] > 0.0 && (angle_deg(end) - 90.0).abs() < 20.0, "class 1, fixed axes: {end:?}");
     }
 }
 
 #[test]
 fn swap_turns_ahead_right_into_back_left() {
     for end in end_points(&prior(false), 4, 50) {
-        assert!(
-            (angle_deg(end) - 135.0).abs() < 20.0,
-            "class 4 with the swap: {end:?}"
-        );
+        assert!((angle_deg(end) - 135.0).abs() < 20.0, "class 4 with the swap: {end:?}");
     }
     for end in end_points(&prior(true), 4, 50) {
-        assert!(
-            (angle_deg(end) + 45.0).abs() < 20.0,
-            "class 4, fixed axes: {end:?}"
-        );
+        assert!((angle_deg(end) + 45.0).abs() < 20.0, "class 4, fixed axes: {end:?}");
     }
 }
 
@@ -136,9 +110,7 @@ fn swap_turns_ahead_right_into_back_left() {
 fn intermediate_points_move_forward_with_the_swap() {
     // Class 1 with the swap: the parabola value is the forward axis and grows monotonically.
     let p = prior(false);
-    let nd = p
-        .sample(&one_hot(1), &[6.0, 8.0], LEN, &mut StdRng::seed_from_u64(5))
-        .unwrap();
+    let nd = p.sample(&one_hot(1), &[6.0, 8.0], LEN, &mut StdRng::seed_from_u64(5)).unwrap();
     let pos = ActionStats::reference().unnormalize_slice(&nd);
     for w in pos.chunks_exact(2).collect::<Vec<_>>().windows(2) {
         assert!(w[1][0] >= w[0][0] - 1e-5, "{pos:?}");
@@ -148,35 +120,15 @@ fn intermediate_points_move_forward_with_the_swap() {
 #[test]
 fn degenerate_end_points_stay_finite() {
     let p = prior(true);
-    for end in [
-        [0.0, 1.0],
-        [0.0, -1.0],
-        [-0.0, 0.0],
-        [1e-300, 3.0],
-        [0.0, 0.0],
-    ] {
+    for end in [[0.0, 1.0], [0.0, -1.0], [-0.0, 0.0], [1e-300, 3.0], [0.0, 0.0]] {
         for h_ratio in [1.0, 1.999, 0.25, 0.374] {
-            let draw = RuleDraw {
-                category: 1,
-                end,
-                h_ratio,
-            };
+            let draw = RuleDraw { category: 1, end, h_ratio };
             let pos = p.positions(&draw, LEN);
             assert!(pos.iter().all(|v| v.is_finite()), "{draw:?}: {pos:?}");
             assert_eq!(pos[2 * LEN - 1], end[1] as f32, "{draw:?} must end at y_e");
         }
     }
-    assert_eq!(
-        p.positions(
-            &RuleDraw {
-                category: 0,
-                end: [1.0, 1.0],
-                h_ratio: 1.5
-            },
-            1
-        ),
-        vec![0.0, 0.0]
-    );
+    assert_eq!(p.positions(&RuleDraw { category: 0, end: [1.0, 1.0], h_ratio: 1.5 }, 1), vec![0.0, 0.0]);
 }
 
 #[test]
@@ -187,15 +139,9 @@ fn categories_follow_the_probabilities() {
         counts[categorical(&[0.25, 0.0, 0.75, 0.0, 0.0], &mut rng).unwrap()] += 1;
     }
     assert_eq!(counts[1] + counts[3] + counts[4], 0, "{counts:?}");
-    assert!(
-        (counts[2] as f64 / 4000.0 - 0.75).abs() < 0.03,
-        "{counts:?}"
-    );
+    assert!((counts[2] as f64 / 4000.0 - 0.75).abs() < 0.03, "{counts:?}");
     // Unnormalised weights are accepted, as by torch.multinomial.
-    assert_eq!(
-        categorical(&[0.0, 0.0, 3.0, 0.0, 0.0], &mut rng).unwrap(),
-        2
-    );
+    assert_eq!(categorical(&[0.0, 0.0, 3.0, 0.0, 0.0], &mut rng).unwrap(), 2);
 }
 
 #[test]
@@ -203,12 +149,8 @@ fn seeded_samples_repeat_and_tensor_path_agrees() {
     let p = prior(false);
     let probs = [0.1f32, 0.2, 0.3, 0.2, 0.2, 0.6, 0.1, 0.1, 0.1, 0.1];
     let coords = [0.5f32, 0.2, -0.1, 0.4];
-    let a = p
-        .sample(&probs, &coords, LEN, &mut StdRng::seed_from_u64(4))
-        .unwrap();
-    let b = p
-        .sample(&probs, &coords, LEN, &mut StdRng::seed_from_u64(4))
-        .unwrap();
+    let a = p.sample(&probs, &coords, LEN, &mut StdRng::seed_from_u64(4)).unwrap();
+    let b = p.sample(&probs, &coords, LEN, &mut StdRng::seed_from_u64(4)).unwrap();
     assert_eq!(a, b);
 
     let dev = Device::flex();
@@ -218,9 +160,7 @@ fn seeded_samples_repeat_and_tensor_path_agrees() {
     full[2 * LEN - 2..2 * LEN].copy_from_slice(&coords[..2]);
     full[4 * LEN - 2..].copy_from_slice(&coords[2..]);
     let coords_t = Tensor::<3>::from_data(TensorData::new(full, [2, LEN, 2]), &dev);
-    let t = p
-        .sample_tensor(probs_t, coords_t, &mut StdRng::seed_from_u64(4))
-        .unwrap();
+    let t = p.sample_tensor(probs_t, coords_t, &mut StdRng::seed_from_u64(4)).unwrap();
     assert_eq!(t.dims(), [2, LEN, 2]);
     assert_eq!(t.try_into_vec_as::<f32>().unwrap(), a);
 }
@@ -230,25 +170,12 @@ fn bad_inputs_are_refused() {
     let p = prior(false);
     let mut rng = StdRng::seed_from_u64(0);
     let shape = |e: PolicyError| matches!(e, PolicyError::Shape { .. });
-    assert!(shape(
-        p.sample(&[0.2; 4], &[0.0, 0.0], LEN, &mut rng).unwrap_err()
-    ));
-    assert!(shape(
-        p.sample(&[0.2; 5], &[0.0, 0.0, 1.0], LEN, &mut rng)
-            .unwrap_err()
-    ));
-    assert!(shape(
-        p.sample(&[0.2; 5], &[0.0, 0.0], 0, &mut rng).unwrap_err()
-    ));
-    assert!(
-        p.sample(&[f32::NAN, 0.2, 0.2, 0.2, 0.2], &[0.0, 0.0], LEN, &mut rng)
-            .is_err()
-    );
+    assert!(shape(p.sample(&[0.2; 4], &[0.0, 0.0], LEN, &mut rng).unwrap_err()));
+    assert!(shape(p.sample(&[0.2; 5], &[0.0, 0.0, 1.0], LEN, &mut rng).unwrap_err()));
+    assert!(shape(p.sample(&[0.2; 5], &[0.0, 0.0], 0, &mut rng).unwrap_err()));
+    assert!(p.sample(&[f32::NAN, 0.2, 0.2, 0.2, 0.2], &[0.0, 0.0], LEN, &mut rng).is_err());
     assert!(p.sample(&[0.0; 5], &[0.0, 0.0], LEN, &mut rng).is_err());
-    assert!(
-        p.sample(&[0.2; 5], &[f32::INFINITY, 0.0], LEN, &mut rng)
-            .is_err()
-    );
+    assert!(p.sample(&[0.2; 5], &[f32::INFINITY, 0.0], LEN, &mut rng).is_err());
     let mut bad = RulePriorConfig::reference();
     bad.angle_ranges.pop();
     assert!(RulePrior::new(bad, ActionStats::reference()).is_err());
@@ -264,11 +191,7 @@ fn direction_classes_match_the_dataset_labels() {
     assert_eq!(direction_class([0.0, 1.0], &r), 1);
     assert_eq!(direction_class([-1.0, 1.0], &r), 2);
     assert_eq!(direction_class([-1.0, 0.0], &r), 3, "180° opens class 3");
-    assert_eq!(
-        direction_class([-1.0, -0.0], &r),
-        3,
-        "atan2(−0, −1) = −180° → 180°"
-    );
+    assert_eq!(direction_class([-1.0, -0.0], &r), 3, "atan2(−0, −1) = −180° → 180°");
     assert_eq!(direction_class([-1.0, -1.0], &r), 3);
     assert_eq!(direction_class([0.0, -1.0], &r), 4, "−90° → 270°");
     assert_eq!(direction_class([1.0, -1e-3], &r), 4);
@@ -293,29 +216,18 @@ fn states_loss_matches_hand_values() {
     let naction = Tensor::<3>::zeros([3, LEN, 2], &dev);
     let coords = naction.clone().add_scalar(0.5);
     let cat = Tensor::<1, Int>::from_data(TensorData::new(vec![0i64, 2, 4], [3]), &dev);
-    let loss = p
-        .loss(logits.clone(), coords, cat.clone(), naction.clone())
-        .unwrap();
+    let loss = p.loss(logits.clone(), coords, cat.clone(), naction.clone()).unwrap();
     let want = -(0.2f64 + 1e-8).ln() + 0.25;
     let got = f64::from(loss.into_scalar::<f32>());
     assert!((got - want).abs() < 1e-5, "{got} vs {want}");
 
     // A confidently wrong class is capped by the +1e-8.
-    let wrong = Tensor::<2>::from_data(
-        TensorData::new(vec![100.0f32, 0., 0., 0., 0.], [1, 5]),
-        &dev,
-    );
+    let wrong = Tensor::<2>::from_data(TensorData::new(vec![100.0f32, 0., 0., 0., 0.], [1, 5]), &dev);
     let one = Tensor::<1, Int>::from_data(TensorData::new(vec![1i64], [1]), &dev);
     let z = Tensor::<3>::zeros([1, LEN, 2], &dev);
-    let capped = f64::from(
-        p.loss(wrong, z.clone(), one, z)
-            .unwrap()
-            .into_scalar::<f32>(),
-    );
+    let capped = f64::from(p.loss(wrong, z.clone(), one, z).unwrap().into_scalar::<f32>());
     assert!((capped + (1e-8f64).ln()).abs() < 0.05, "{capped}");
 
-    let e = p
-        .loss(logits, naction.clone().narrow(1, 0, 4), cat, naction)
-        .unwrap_err();
+    let e = p.loss(logits, naction.clone().narrow(1, 0, 4), cat, naction).unwrap_err();
     assert!(matches!(e, PolicyError::Shape { .. }), "{e}");
 }
