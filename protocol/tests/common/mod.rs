@@ -1,0 +1,323 @@
+//! Shared by the property and fuzz tests: a proptest strategy for every message kind, and one
+//! fixed valid example per kind (the fuzzers' seeds).
+
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)] // test helpers may panic on failure
+
+use navifleet_protocol::*;
+use proptest::collection::vec;
+use proptest::prelude::*;
+
+fn id<T: TryFrom<String> + std::fmt::Debug>() -> impl Strategy<Value = T>
+where
+    T::Error: std::fmt::Debug,
+{
+    "[A-Za-z0-9_-]{1,16}".prop_map(|s| T::try_from(s).unwrap())
+}
+
+fn ckpt() -> impl Strategy<Value = CheckpointId> {
+    any::<[u8; 32]>().prop_map(|h| CheckpointId::from_sha256(&h))
+}
+
+fn text() -> impl Strategy<Value = String> {
+    ".{0,24}"
+}
+
+fn f32s() -> impl Strategy<Value = f32> {
+    -1.0e6f32..1.0e6f32
+}
+
+fn prior() -> impl Strategy<Value = WirePrior> {
+    prop_oneof![Just(WirePrior::Gaussian), Just(WirePrior::Rule), Just(WirePrior::Cvae)]
+}
+
+fn summary() -> impl Strategy<Value = EvalSummary> {
+    (any::<u32>(), 0.0f32..=1.0, f32s(), f32s(), f32s()).prop_map(|(episodes, s, c, p, t)| EvalSummary {
+        episodes,
+        success_rate: s,
+        collisions_per_episode: c,
+        mean_path_length_m: p,
+        mean_time_s: t,
+    })
+}
+
+fn shard_info() -> impl Strategy<Value = ShardInfo> {
+    (id(), any::<u32>(), any::<[u8; 32]>(), text(), any::<u64>()).prop_map(
+        |(shard, samples, content_hash, episode, bytes)| ShardInfo { shard, samples, content_hash, episode, bytes },
+    )
+}
+
+pub fn wire_sample() -> impl Strategy<Value = WireSample> {
+    (1u8..=3, 1u16..=6, 1u16..=6, 1u8..=8)
+        .prop_flat_map(|(f, h, w, l)| {
+            let img = 3 * h as usize * w as usize;
+            (
+                (Just((f, h, w, l)), id(), any::<u32>()),
+                (vec(any::<u8>(), f as usize * img), vec(any::<u8>(), img), vec(f32s(), 2 * l as usize)),
+                (any::<u32>(), any::<bool>(), 0.0f32..=1.0, any::<u8>(), [f32s(), f32s()]),
+            )
+        })
+        .prop_map(|(((frames, height, width, waypoints), shard, index), (obs, goal, actions), rest)| WireSample {
+            id: SampleRef { shard, index },
+            frames,
+            height,
+            width,
+            obs,
+            goal,
+            waypoints,
+            actions,
+            distance: rest.0,
+            goal_is_negative: rest.1,
+            action_mask: rest.2,
+            action_category: rest.3,
+            goal_pos: rest.4,
+        })
+}
+
+fn data_messages() -> impl Strategy<Value = AnyMessage> {
+    prop_oneof![
+        (id(), any::<u64>(), any::<u64>(), vec(shard_info(), 0..4)).prop_map(|(worker, incarnation, seq, shards)| {
+            AnyMessage::ShardAnnouncement(ShardAnnouncement { worker, incarnation, seq, shards })
+        }),
+        (any::<u64>(), any::<u64>(), id(), proptest::sample::subsequence((0..200u32).collect::<Vec<_>>(), 1..50))
+            .prop_flat_map(|(lease, epoch, shard, idx)| (Just((lease, epoch, shard)), Just(idx).prop_shuffle()))
+            .prop_flat_map(|(head, indices)| (Just(head), Just(indices), any::<u64>(), any::<u64>(), 1u32..100))
+            .prop_map(|((lease, epoch, shard), indices, deadline_ms, seed, max_batch_samples)| {
+                AnyMessage::LeaseGrant(LeaseGrant {
+                    lease,
+                    epoch,
+                    shard,
+                    indices,
+                    deadline_ms,
+                    seed,
+                    max_batch_samples,
+                })
+            }),
+        (any::<u64>(), text()).prop_map(|(lease, reason)| AnyMessage::LeaseRevoke(LeaseRevoke { lease, reason })),
+        (any::<u64>(), id(), any::<u32>(), vec(wire_sample(), 1..3)).prop_map(|(lease, worker, seq, samples)| {
+            AnyMessage::SampleBatch(SampleBatch { lease, worker, seq, samples })
+        }),
+        (proptest::option::of(any::<u64>()), any::<u64>())
+            .prop_map(|(lease, granted)| AnyMessage::Credit(Credit { lease, granted })),
+        (id(), any::<u64>(), vec((any::<u64>(), any::<u64>()), 0..4), any::<u64>(), any::<u32>(), any::<u64>())
+            .prop_map(|(worker, seq, l, samples_sent, queue_depth, uptime_ms)| {
+                let leases = l.into_iter().map(|(lease, sent)| LeaseProgress { lease, sent }).collect();
+                AnyMessage::WorkerProgress(WorkerProgress { worker, seq, leases, samples_sent, queue_depth, uptime_ms })
+            }),
+        (any::<u64>(), id(), any::<u32>(), any::<u64>()).prop_map(|(lease, worker, batches, samples)| {
+            AnyMessage::LeaseDone(LeaseDone { lease, worker, batches, samples })
+        }),
+        (any::<u64>(), id(), text(), any::<bool>()).prop_map(|(lease, worker, reason, retryable)| {
+            AnyMessage::LeaseFailed(LeaseFailed { lease, worker, reason, retryable })
+        }),
+    ]
+}
+
+fn eval_messages() -> impl Strategy<Value = AnyMessage> {
+    let spec = (text(), text(), any::<u64>()).prop_map(|(scene, task, seed)| EvalEpisodeSpec { scene, task, seed });
+    prop_oneof![
+        (any::<u64>(), ckpt(), prior(), 1u32..64, any::<u32>(), any::<u32>(), vec(spec, 1..4), any::<u64>()).prop_map(
+            |(job, checkpoint, prior, k, sampler_steps, max_steps, episodes, deadline_ms)| {
+                AnyMessage::EvalJob(EvalJob {
+                    job,
+                    checkpoint,
+                    prior,
+                    k,
+                    sampler_steps,
+                    max_steps,
+                    episodes,
+                    deadline_ms,
+                })
+            }
+        ),
+        (
+            (any::<u64>(), any::<u32>(), id(), ckpt(), text(), text(), any::<u64>(), prior()),
+            (any::<u32>(), any::<bool>(), any::<u32>(), f32s(), f32s(), any::<u32>(), proptest::option::of(text())),
+        )
+            .prop_map(|((job, episode, worker, checkpoint, scene, task, seed, prior), r)| {
+                AnyMessage::EvalResult(EvalResult {
+                    job,
+                    episode,
+                    worker,
+                    checkpoint,
+                    scene,
+                    task,
+                    seed,
+                    prior,
+                    k: r.0,
+                    success: r.1,
+                    collisions: r.2,
+                    path_length_m: r.3,
+                    time_s: r.4,
+                    steps: r.5,
+                    error: r.6,
+                })
+            }),
+    ]
+}
+
+fn manifest() -> impl Strategy<Value = CheckpointManifest> {
+    (1u32..5000, 0u64..20_000)
+        .prop_flat_map(|(chunk_size, total_size)| {
+            let n = total_size.div_ceil(u64::from(chunk_size)) as usize;
+            (
+                (Just((chunk_size, total_size)), vec(any::<[u8; 32]>(), n), ckpt(), proptest::option::of(ckpt())),
+                (text(), [f32s(), f32s()], prior(), any::<u64>(), any::<u64>(), vec(any::<u8>(), 0..32)),
+                (proptest::option::of(summary()), any::<u64>(), any::<[u8; 32]>(), vec(any::<u8>(), 64)),
+            )
+        })
+        .prop_map(|(((chunk_size, total_size), chunk_sha256, id, parent), a, (eval, created_at_ms, signer, sig))| {
+            let stats = WireActionStats { min: [f64::from(a.1[0]), -1.0], max: [f64::from(a.1[1]), 1.0] };
+            CheckpointManifest {
+                content: ManifestContent {
+                    format_version: CHECKPOINT_FORMAT_VERSION,
+                    id,
+                    parent,
+                    model_config_json: a.0,
+                    action_stats: stats,
+                    prior: a.2,
+                    step: a.3,
+                    epoch: a.4,
+                    loader_cursor: a.5,
+                    eval,
+                    chunk_size,
+                    total_size,
+                    chunk_sha256,
+                    created_at_ms,
+                    signer,
+                },
+                signature: sig.try_into().unwrap(),
+            }
+        })
+}
+
+fn checkpoint_messages() -> impl Strategy<Value = AnyMessage> {
+    prop_oneof![
+        manifest().prop_map(AnyMessage::CheckpointManifest),
+        (
+            ckpt(),
+            proptest::option::of(ckpt()),
+            any::<u64>(),
+            any::<u64>(),
+            any::<u64>(),
+            any::<u64>(),
+            proptest::option::of(summary())
+        )
+            .prop_map(|(id, parent, step, epoch, total_size, created_at_ms, eval)| {
+                AnyMessage::CheckpointAnnouncement(CheckpointAnnouncement {
+                    id,
+                    parent,
+                    step,
+                    epoch,
+                    total_size,
+                    created_at_ms,
+                    eval,
+                })
+            }),
+        (ckpt(), any::<u32>())
+            .prop_map(|(checkpoint, index)| AnyMessage::ChunkRequest(ChunkRequest { checkpoint, index })),
+        (ckpt(), any::<u32>(), vec(any::<u8>(), 0..512))
+            .prop_map(|(checkpoint, index, bytes)| AnyMessage::Chunk(Chunk { checkpoint, index, bytes })),
+    ]
+}
+
+fn fleet_messages() -> impl Strategy<Value = AnyMessage> {
+    let stage = prop_oneof![
+        Just(RolloutStage::Canary),
+        any::<u32>().prop_map(RolloutStage::Wave),
+        Just(RolloutStage::Full),
+        Just(RolloutStage::Rollback)
+    ];
+    let swap = prop_oneof![Just(SwapPolicy::NextTick), Just(SwapPolicy::BetweenEpisodes), Just(SwapPolicy::StageOnly)];
+    let state = prop_oneof![
+        Just(AgentState::Idle),
+        Just(AgentState::Fetching),
+        Just(AgentState::Verifying),
+        Just(AgentState::Running),
+        Just(AgentState::Degraded),
+        Just(AgentState::Failed)
+    ];
+    prop_oneof![
+        (id(), any::<u64>(), ckpt(), id(), stage, swap).prop_map(|(robot, seq, checkpoint, rollout, stage, swap)| {
+            AnyMessage::FleetDesired(FleetDesired { robot, seq, checkpoint, rollout, stage, swap })
+        }),
+        (
+            (id(), any::<u64>(), proptest::option::of(ckpt()), proptest::option::of(ckpt()), any::<u64>()),
+            (proptest::option::of(id()), state, any::<u32>(), any::<u32>()),
+            (any::<u64>(), any::<u64>(), any::<u64>(), any::<u64>(), any::<u64>(), any::<u64>(), text()),
+        )
+            .prop_map(|((robot, seq, active, standby, desired_seq), (rollout, state, p50, p99), c)| {
+                AnyMessage::FleetStatus(FleetStatus {
+                    robot,
+                    seq,
+                    active,
+                    standby,
+                    desired_seq,
+                    rollout,
+                    state,
+                    latency_p50_us: p50,
+                    latency_p99_us: p99,
+                    episodes: c.0,
+                    successes: c.1,
+                    collisions: c.2,
+                    interventions: c.3,
+                    spool_bytes: c.4,
+                    uptime_ms: c.5,
+                    message: c.6,
+                })
+            }),
+        (
+            id(),
+            id(),
+            any::<[u8; 32]>(),
+            any::<u64>(),
+            1u32..1_000_000,
+            any::<bool>(),
+            any::<u32>(),
+            proptest::option::of(ckpt())
+        )
+            .prop_map(|(robot, episode, sha256, size, chunk_size, success, interventions, checkpoint)| {
+                AnyMessage::EpisodeOffer(EpisodeOffer {
+                    robot,
+                    episode,
+                    sha256,
+                    size,
+                    chunk_size,
+                    success,
+                    interventions,
+                    checkpoint,
+                })
+            }),
+        (id(), id(), any::<u32>(), vec(any::<u8>(), 0..512)).prop_map(|(robot, episode, index, bytes)| {
+            AnyMessage::EpisodeChunk(EpisodeChunk { robot, episode, index, bytes })
+        }),
+        (id(), id(), any::<[u8; 32]>()).prop_map(|(robot, episode, sha256)| AnyMessage::EpisodeAck(EpisodeAck {
+            robot,
+            episode,
+            sha256
+        })),
+    ]
+}
+
+/// Any valid message of any kind.
+pub fn any_message() -> impl Strategy<Value = AnyMessage> {
+    prop_oneof![data_messages(), eval_messages(), checkpoint_messages(), fleet_messages()]
+}
+
+/// One valid message per kind, deterministic (seeds for the mutation fuzzer and the corpus).
+pub fn one_of_each() -> Vec<AnyMessage> {
+    use proptest::strategy::ValueTree;
+    use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
+    let rng = TestRng::from_seed(RngAlgorithm::ChaCha, &[7; 32]);
+    let mut runner = TestRunner::new_with_rng(Config::default(), rng);
+    let strategy = any_message();
+    let mut found: std::collections::BTreeMap<Kind, AnyMessage> = Default::default();
+    for _ in 0..100_000 {
+        let msg = strategy.new_tree(&mut runner).unwrap().current();
+        found.entry(msg.kind()).or_insert(msg);
+        if found.len() == Kind::ALL.len() {
+            break;
+        }
+    }
+    assert_eq!(found.len(), Kind::ALL.len(), "strategy misses a kind");
+    found.into_values().collect()
+}
