@@ -1,6 +1,8 @@
 //! The same weights give the same outputs on every compiled backend. The LibTorch check only runs
 //! in a `--features tch` build (see README for the PyTorch setup).
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic: a failure is a test failure
+
 use burn::tensor::{Device, Distribution, Tensor};
 use navifleet_policy::checkpoint::{module_from_bytes, module_to_bytes};
 use navifleet_policy::config::PolicyConfig;

@@ -1,6 +1,8 @@
 //! The inference API: shapes, determinism, the "source" (prior-only) mode, every prior and method,
 //! and that the cached fast path equals a plain sampler run over the uncached UNet.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic: a failure is a test failure
+
 use burn::tensor::{Device, Distribution, Tensor};
 use navifleet_policy::bridge::{HostNoise, VeBridge, sampler};
 use navifleet_policy::config::{Method, PolicyConfig, PriorKind};

@@ -4,10 +4,12 @@
 //! "Fixed batch" includes the step's randomness: the RNG is re-seeded before every step so the goal
 //! mask, σ, noise and prior draws are the same each time and the objective is a fixed function.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic: a failure is a test failure
+
 use std::collections::BTreeMap;
 
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
-use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor};
 use navifleet_policy::config::{Method, PolicyConfig, PriorKind};
 use navifleet_policy::losses::{cvae_loss, training_loss};
