@@ -7,9 +7,10 @@
 use std::time::{Duration, Instant};
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams, Optimizer};
+use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Distribution, Tensor};
 use navifleet_policy::config::{Method, PolicyConfig, PriorKind};
+use navifleet_policy::encoder::set_parallel_backbones;
 use navifleet_policy::losses::training_loss;
 use navifleet_policy::processor::TrainBatch;
 use navifleet_policy::{GenerateOptions, Policy};
@@ -82,6 +83,13 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
         if want(&format!("encoder B={b}")) {
             push(format!("encoder B={b}"), time(encode, warm, min, 200, budget));
         }
+        // The same with the backbone work on one thread of ops (see `set_parallel_backbones`).
+        let work = format!("encoder B={b}, backbones not split over 2 threads");
+        if want(&work) {
+            set_parallel_backbones(false);
+            push(work, time(encode, warm, min, 200, budget));
+            set_parallel_backbones(true);
+        }
         let masked = || {
             if let Ok(ctx) = policy.encode_masked(obs.clone()) {
                 drop(ctx.c.into_data());
@@ -108,7 +116,7 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
         );
     }
 
-    let mut generate = |b: usize, n: usize, k: usize, method: Method, rng: &mut StdRng| {
+    let generate = |b: usize, n: usize, k: usize, method: Method, rng: &mut StdRng| {
         let mut pc = cfg.clone();
         pc.method = method;
         let Ok(p) = Policy::new(pc, policy.model().clone(), None) else {

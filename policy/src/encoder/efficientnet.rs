@@ -9,10 +9,9 @@ use burn::module::{Flag, Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Dropout, DropoutConfig, GroupNorm, GroupNormConfig, PaddingConfig2d};
 use burn::tensor::activation::sigmoid;
-use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Distribution, Tensor};
 
-use super::ops::{group_norm, pointwise, pointwise_pooled, swish};
+use super::ops::{conv1x1, depthwise, global_mean, group_norm, pointwise_pooled, swish};
 
 /// The resolution `efficientnet_pytorch` precomputes its "static same" padding for, whatever the
 /// real input size is. Reproducing this (not true same padding) is what makes imported weights
@@ -175,14 +174,14 @@ impl MbConv {
         let shortcut = self.residual.then(|| input.clone());
         let mut x = input;
         if let (Some(conv), Some(bn)) = (&self.expand_conv, &self.bn0) {
-            x = swish(group_norm(bn, pointwise(conv, x)));
+            x = swish(group_norm(bn, conv1x1(conv, x)));
         }
-        x = swish(group_norm(&self.bn1, self.depthwise_conv.forward(x)));
+        x = swish(group_norm(&self.bn1, depthwise(&self.depthwise_conv, x)));
         let [n, mid, _, _] = x.dims();
-        let squeezed = adaptive_avg_pool2d(x.clone(), [1, 1]).reshape([n, mid]);
-        let excite = pointwise_pooled(&self.se_expand, swish(pointwise_pooled(&self.se_reduce, squeezed)));
+        let excite =
+            pointwise_pooled(&self.se_expand, swish(pointwise_pooled(&self.se_reduce, global_mean(x.clone()))));
         x = x * sigmoid(excite).reshape([n, mid, 1, 1]);
-        x = group_norm(&self.bn2, pointwise(&self.project_conv, x));
+        x = group_norm(&self.bn2, conv1x1(&self.project_conv, x));
         match shortcut {
             Some(input) => self.drop_connect.forward(x) + input,
             None => x,
@@ -243,7 +242,7 @@ impl EfficientNet {
         for block in &self.blocks {
             x = block.forward(x);
         }
-        swish(group_norm(&self.bn1, pointwise(&self.conv_head, x)))
+        swish(group_norm(&self.bn1, conv1x1(&self.conv_head, x)))
     }
 
     /// Pooled features: `forward_features`, global average pool, flatten, dropout.
@@ -253,9 +252,7 @@ impl EfficientNet {
     /// - input: `[N, in_channels, H, W]`
     /// - output: `[N, 1280]`
     pub fn forward(&self, input: Tensor<4>) -> Tensor<2> {
-        let features = adaptive_avg_pool2d(self.forward_features(input), [1, 1]);
-        let [n, c, _, _] = features.dims();
-        self.dropout.forward(features.reshape([n, c]))
+        self.dropout.forward(global_mean(self.forward_features(input)))
     }
 }
 

@@ -3,7 +3,10 @@
 //! [`PolicyError::Shape`] rather than a panic inside a backend op. The plain methods in
 //! `mod.rs` call these and panic with the same message.
 
-use burn::tensor::{Bool, Tensor, TensorData};
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use burn::tensor::{Bool, Device, Tensor, TensorData};
 
 use super::VisionEncoder;
 use crate::error::{PolicyError, Result};
@@ -47,17 +50,47 @@ impl VisionEncoder {
     /// - obs: `[B, 3·F, H, W]`, frames oldest first
     /// - output: `[B, F, E]`
     pub fn try_encode_obs(&self, obs: Tensor<4>) -> Result<Tensor<3>> {
-        let [b, c, h, w] = obs.dims();
+        let [b, c, _, _] = obs.dims();
         let f = self.num_frames;
         if c != 3 * f {
             let expected = format!("[B, {}, H, W]", 3 * f);
             return Err(shape_error("VisionEncoder::encode_obs", expected, &obs.dims()));
         }
-        // Frame-major along the batch (all B of frame 0, then frame 1, …) as the reference does.
-        let frames = obs.reshape([b, f, 3, h, w]).swap_dims(0, 1).reshape([f * b, 3, h, w]);
-        let tokens = self.try_encode_frames(frames)?;
+        let (tokens, _) = self.encode_frames_and_goal(frames_of(obs, f), None)?;
         let e = tokens.dims()[1];
         Ok(tokens.reshape([f, b, e]).swap_dims(0, 1))
+    }
+
+    /// Frame tokens `[N, E]` and, when `goal` = (current, goal) is given, the goal token
+    /// `[B, E]`.
+    ///
+    /// Where [`overlap`] allows, the images are split into two halves that run on two threads:
+    /// on a CPU backend a large share of the backbone (every element-wise op) runs on one core
+    /// at a time, so a second independent op sequence fills the other core. Each image's
+    /// computation is the same either way; only how images are grouped into batches changes.
+    pub(crate) fn encode_frames_and_goal(
+        &self,
+        frames: Tensor<4>,
+        goal: Option<(Tensor<4>, Tensor<4>)>,
+    ) -> Result<(Tensor<2>, Option<Tensor<2>>)> {
+        let encode_goal = |(current, goal)| self.try_encode_goal(current, goal);
+        let n = frames.dims()[0];
+        let goals = goal.as_ref().map_or(0, |(current, _)| current.dims()[0]);
+        // Frames kept on this thread: half of all images, rounded up.
+        let here = (n + goals).div_ceil(2).min(n);
+        if !overlap(&frames.device()) || n + goals < 2 {
+            return Ok((self.try_encode_frames(frames)?, goal.map(encode_goal).transpose()?));
+        }
+        if here == n {
+            let (tokens, goal_token) = join(|| self.try_encode_frames(frames), || goal.map(encode_goal).transpose());
+            return Ok((tokens?, goal_token?));
+        }
+        let there = frames.clone().narrow(0, here, n - here);
+        let (first, (second, goal_token)) = join(
+            || self.try_encode_frames(frames.narrow(0, 0, here)),
+            || (self.try_encode_frames(there), goal.map(encode_goal).transpose()),
+        );
+        Ok((Tensor::cat(vec![first?, second?], 0), goal_token?))
     }
 
     /// Tokens → context: positional encoding, transformer with the goal token as padding where
@@ -153,8 +186,11 @@ impl VisionEncoder {
             return self.try_forward_masked(obs);
         }
         let current = obs.clone().narrow(1, c - 3, 3);
-        let obs_tokens = self.try_encode_obs(obs)?;
-        let goal_token = self.try_encode_goal(current, goal)?;
+        let f = self.num_frames;
+        let (tokens, goal_token) = self.encode_frames_and_goal(frames_of(obs, f), Some((current, goal)))?;
+        let e = tokens.dims()[1];
+        let obs_tokens = tokens.reshape([f, b, e]).swap_dims(0, 1);
+        let goal_token = goal_token.ok_or_else(|| PolicyError::Unsupported("goal token missing".to_string()))?;
         self.fuse_checked(obs_tokens, goal_token, &masked)
     }
 
@@ -168,6 +204,50 @@ impl VisionEncoder {
     pub fn try_forward_masked(&self, obs: Tensor<4>) -> Result<Tensor<2>> {
         self.try_fuse_masked(self.try_encode_obs(obs)?)
     }
+}
+
+/// `[B, 3·F, H, W]` → `[F·B, 3, H, W]`, frame-major along the batch (all B of frame 0, then
+/// frame 1, …) as the reference does.
+fn frames_of(obs: Tensor<4>, f: usize) -> Tensor<4> {
+    let [b, _, h, w] = obs.dims();
+    obs.reshape([b, f, 3, h, w]).swap_dims(0, 1).reshape([f * b, 3, h, w])
+}
+
+static PARALLEL_BACKBONES: AtomicBool = AtomicBool::new(true);
+
+/// Whether inference splits the backbone work of one encoder call over two threads (on by
+/// default; process-wide).
+///
+/// On a CPU backend about half of the backbone time is element-wise ops that run on one core,
+/// so two independent halves of the images nearly double throughput on an idle 2-core machine
+/// (B = 1 backbones 61 → 36 ms on flex). On a machine whose cores are already busy it gains
+/// nothing and costs a few percent.
+///
+/// The second half runs on a scoped `std::thread` that waits for the backend's rayon pool,
+/// while the calling thread waits for it in turn. Calling the encoder from inside rayon tasks
+/// on *every* worker of that pool at once could in principle leave the pool with no free
+/// worker for those helper threads; turn the split off in such a program.
+pub fn set_parallel_backbones(enabled: bool) {
+    PARALLEL_BACKBONES.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether [`VisionEncoder::encode_frames_and_goal`] splits its work over two threads: when
+/// enabled ([`set_parallel_backbones`]), for inference only (an autodiff graph is recorded on
+/// the calling thread), with at least two cores to use.
+fn overlap(device: &Device) -> bool {
+    static CORES: OnceLock<usize> = OnceLock::new();
+    let cores = *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    PARALLEL_BACKBONES.load(Ordering::Relaxed) && !device.is_autodiff() && cores > 1
+}
+
+/// Runs `a` on this thread and `b` on a scoped second one; a panic in `b` is re-raised here.
+fn join<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
+    std::thread::scope(|scope| {
+        let handle = scope.spawn(b);
+        let first = a();
+        let second = handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        (first, second)
+    })
 }
 
 /// The mask as host booleans: it only steers control flow and builds tiny constant tensors.

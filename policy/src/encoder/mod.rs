@@ -30,6 +30,7 @@ mod transformer;
 
 pub use backbone::Backbone;
 pub use efficientnet::{DropConnect, EFFICIENTNET_B0_FEATURES, EfficientNet, MbConv};
+pub use forward::set_parallel_backbones;
 pub use pos_encoding::{PositionalEncoding, sinusoid_table};
 pub use small_cnn::{SmallCnn, SmallCnnStage};
 pub use transformer::{SelfAttention, TransformerEncoder, TransformerLayer};

@@ -304,3 +304,21 @@ fn timing_reference_b1() {
     time("forward, goal masked", &|| enc.forward(obs.clone(), goal.clone(), mask(&[1.0], &dev)));
     time("one frame", &|| enc.encode_frames(goal.clone()));
 }
+
+/// The two-thread split of the backbone work gives the tokens of the one-thread computation.
+#[test]
+fn splitting_the_backbones_over_two_threads_changes_nothing() {
+    let dev = Device::flex();
+    let enc = small(&dev);
+    for b in [1usize, 2, 3] {
+        let frames = images(F * b, 3, 64, &dev);
+        let (current, goal) = (images(b, 3, 64, &dev), images(b, 3, 64, &dev));
+        let (tokens, goal_token) =
+            enc.encode_frames_and_goal(frames.clone(), Some((current.clone(), goal.clone()))).unwrap();
+        assert!(max_diff(&tokens, &enc.encode_frames(frames.clone())) < 1e-6);
+        assert!(max_diff(&goal_token.unwrap(), &enc.encode_goal(current, goal)) < 1e-6);
+        let (masked, none) = enc.encode_frames_and_goal(frames.clone(), None).unwrap();
+        assert!(none.is_none());
+        assert!(max_diff(&masked, &enc.encode_frames(frames)) < 1e-6);
+    }
+}
