@@ -223,10 +223,8 @@ static PARALLEL_BACKBONES: AtomicBool = AtomicBool::new(true);
 /// (B = 1 backbones 61 → 36 ms on flex). On a machine whose cores are already busy it gains
 /// nothing and costs a few percent.
 ///
-/// The second half runs on a scoped `std::thread` that waits for the backend's rayon pool,
-/// while the calling thread waits for it in turn. Calling the encoder from inside rayon tasks
-/// on *every* worker of that pool at once could in principle leave the pool with no free
-/// worker for those helper threads; turn the split off in such a program.
+/// The halves run through `rayon::join` on the same pool the CPU backend uses, so a call from
+/// inside rayon tasks cannot starve the pool: a busy worker simply runs both halves itself.
 pub fn set_parallel_backbones(enabled: bool) {
     PARALLEL_BACKBONES.store(enabled, Ordering::Relaxed);
 }
@@ -240,14 +238,9 @@ fn overlap(device: &Device) -> bool {
     PARALLEL_BACKBONES.load(Ordering::Relaxed) && !device.is_autodiff() && cores > 1
 }
 
-/// Runs `a` on this thread and `b` on a scoped second one; a panic in `b` is re-raised here.
+/// Runs `a` and `b` in parallel on the rayon pool (work-stealing: never blocks a worker).
 fn join<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
-    std::thread::scope(|scope| {
-        let handle = scope.spawn(b);
-        let first = a();
-        let second = handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
-        (first, second)
-    })
+    rayon::join(a, b)
 }
 
 /// The mask as host booleans: it only steers control flow and builds tiny constant tensors.
