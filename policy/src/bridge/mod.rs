@@ -94,7 +94,7 @@ impl VeBridge {
     /// s_t = t·√(1 − t²/T²).
     ///
     /// # Shapes
-    /// - `x0`, `x_t_end`, `noise`: `[B, T, 2]`; `sigmas`: B values.
+    /// - `x0`, `x_end`, `noise`: `[B, T, 2]`; `sigmas`: B values.
     pub fn bridge_sample(&self, x0: Tensor<3>, x_end: Tensor<3>, noise: Tensor<3>, sigmas: &[f64]) -> Tensor<3> {
         let tt2 = self.config.sigma_max * self.config.sigma_max;
         let device = x0.device();
