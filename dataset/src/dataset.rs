@@ -129,14 +129,44 @@ impl Dataset {
         self.materialise(plan)
     }
 
+    /// Sample `local` of episode `e` (its shard), with an explicit `seed`, for a data plane that
+    /// serves episodes as shards. Everything equals [`Dataset::get`] except that a negative's
+    /// goal image is left empty: which frame a negative shows is drawn from the whole dataset,
+    /// and a worker holding only some episodes would draw a different one than a worker
+    /// holding others. The loader fills it from the batch instead (in-batch negatives), so the
+    /// sample is a function of (seed, epoch, episode, index) only, whoever builds it. For the
+    /// same reason a negative's `goal_pos` (which the plan reads at the drawn goal's frame
+    /// number) is zero.
+    pub fn shard_sample(&mut self, e: usize, local: usize, seed: u64, epoch: u64) -> Result<Sample> {
+        let range = self.index.samples_of(e);
+        if local >= range.len() {
+            return Err(Error::OutOfRange { what: "shard sample", index: local, len: range.len() });
+        }
+        let mut plan = sample::plan(&self.index, range.start + local, seed, epoch)?;
+        if plan.goal_is_negative {
+            plan.goal_pos = [0.0; 2];
+        }
+        self.fetch(plan, false)
+    }
+
     /// Fetches the frames a plan names.
     pub fn materialise(&mut self, plan: SamplePlan) -> Result<Sample> {
+        self.fetch(plan, true)
+    }
+
+    /// Fetches the context frames and, unless it is a negative and `negative_goal` is false,
+    /// the goal frame.
+    fn fetch(&mut self, plan: SamplePlan, negative_goal: bool) -> Result<Sample> {
         let size = self.config.sample.image_size;
         let mut obs = Vec::with_capacity(plan.context.len() * size.chw_len());
         for &t in &plan.context {
             obs.extend_from_slice(&self.frame(plan.episode, t)?);
         }
-        let goal = self.frame(plan.goal_episode, plan.goal_frame)?.to_vec();
+        let goal = if plan.goal_is_negative && !negative_goal {
+            Vec::new()
+        } else {
+            self.frame(plan.goal_episode, plan.goal_frame)?.to_vec()
+        };
         Ok(Sample {
             id: plan.id,
             obs_images: obs,

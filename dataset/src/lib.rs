@@ -6,6 +6,7 @@
 //! error.rs            Error + Result: the one error type of the crate
 //! limits.rs           ReadLimits: caps on every size read from disk
 //! fsutil.rs           atomic file replacement (temp, fsync, rename, fsync dir)
+//! files.rs            episode files under data directories, content hashes (shards)
 //! image_io.rs         bounded JPEG/PNG decoding, JPEG encoding
 //! mcapio/             bounded MCAP reading: record parsing, chunks, file scan, random access
 //! episode/            episode files (MCAP, ROS 2 profile)
@@ -41,6 +42,7 @@ pub mod actions;
 mod cache;
 mod dataset;
 mod error;
+mod files;
 mod fsutil;
 pub mod image_io;
 mod index;
@@ -59,6 +61,7 @@ pub use episode::{
     Odom, Outcome, PolicyOutput, RecordingState, RecoveryReport, Source, WriterConfig, recover, recover_to,
 };
 pub use error::{Error, Result};
+pub use files::{EPISODE_EXTENSION, EpisodeFiles, MAX_EPISODE_FILES, file_sha256, find_episodes};
 pub use fsutil::{PARTIAL_SUFFIX, write_atomic};
 pub use index::{DatasetIndex, EpisodeInfo};
 pub use limits::ReadLimits;

@@ -16,7 +16,11 @@ use crate::index::DatasetIndex;
 use crate::transform::ImageSize;
 
 /// Sample construction parameters; defaults are the reference's navibridge.yaml values.
-#[derive(Debug, Clone, PartialEq)]
+///
+/// Deserialises from a TOML/JSON table where every field is optional (`[sample]` in the worker
+/// and trainer configs); unknown fields are refused.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SampleConfig {
     /// Past frames besides the current one (frames curr−3s … curr). Default 3.
     pub context_size: usize,
@@ -86,6 +90,34 @@ impl SampleConfig {
         self.image_size.validate()
     }
 
+    /// A sha256 over every field, in a fixed encoding: workers put it in their shard
+    /// announcements and the trainer refuses shards counted under another configuration
+    /// (the sample counts and shapes would not match what it plans and trains on).
+    pub fn digest(&self) -> [u8; 32] {
+        let mut h = Sha256::new();
+        h.update(b"navifleet-sample-config-v1");
+        for v in [
+            self.context_size,
+            self.len_traj_pred,
+            self.waypoint_spacing,
+            self.end_slack,
+            self.max_dist_cat,
+            self.min_action_distance,
+            self.max_action_distance,
+        ] {
+            h.update((v as u64).to_le_bytes());
+        }
+        h.update([u8::from(self.normalize)]);
+        h.update(self.image_size.width.to_le_bytes());
+        h.update(self.image_size.height.to_le_bytes());
+        h.update((self.direction_bins.len() as u64).to_le_bytes());
+        for [lo, hi] in &self.direction_bins {
+            h.update(lo.to_bits().to_le_bytes());
+            h.update(hi.to_bits().to_le_bytes());
+        }
+        h.finalize().into()
+    }
+
     /// The `curr` values an episode of `frames` frames yields:
     /// `[context_size·s, frames − end_slack − len_traj_pred·s)`.
     pub fn curr_range(&self, frames: usize) -> std::ops::Range<usize> {
@@ -145,7 +177,7 @@ pub struct Sample {
     pub id: SampleId,
     /// `(context_size + 1, 3, H, W)` CHW uint8, oldest frame first.
     pub obs_images: Vec<u8>,
-    /// `(3, H, W)` CHW uint8.
+    /// `(3, H, W)` CHW uint8; empty for a negative from [`crate::Dataset::shard_sample`].
     pub goal_image: Vec<u8>,
     /// Image size the buffers use.
     pub image_size: ImageSize,

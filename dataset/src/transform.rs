@@ -9,7 +9,8 @@ use image::RgbImage;
 use crate::error::{Error, Result};
 
 /// Model input size in pixels. Default 96×96 (the reference `image_size: [96, 96]`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ImageSize {
     /// Width in pixels.
     pub width: u32,

@@ -133,7 +133,7 @@ impl Error {
     }
 
     /// A [`Error::Zenoh`] for operation `op`.
-    pub(crate) fn zenoh(op: impl Into<String>, source: zenoh::Error) -> Self {
+    pub fn zenoh(op: impl Into<String>, source: zenoh::Error) -> Self {
         Error::Zenoh { op: op.into(), source }
     }
 

@@ -25,7 +25,7 @@
 //! let keys = Keys::new(Deployment::new("lab")?);
 //! let me = WorkerId::new("w1")?;
 //! let session = navifleet_protocol::open_session(&Default::default()).await?;
-//! let msg = ShardAnnouncement { worker: me.clone(), incarnation: 7, seq: 0, shards: vec![] };
+//! let msg = ShardAnnouncement { worker: me.clone(), incarnation: 7, seq: 0, sample_config: [0; 32], shards: vec![] };
 //! let publisher = TrafficClass::Control.apply(session.declare_publisher(keys.shards(&me))).await
 //!     .map_err(|e| navifleet_protocol::Error::Zenoh { op: "declare publisher".into(), source: e })?;
 //! publisher.put(encode(&msg)?).await.ok();

@@ -7,7 +7,7 @@ mod common;
 use navifleet_protocol::*;
 
 fn credit() -> Vec<u8> {
-    encode(&Credit { lease: Some(3), granted: 64 }).unwrap()
+    encode(&Credit { incarnation: 1, lease: Some(3), granted: 64 }).unwrap()
 }
 
 fn header(kind: u16, body_len: u32) -> Vec<u8> {
@@ -80,8 +80,13 @@ fn encoder_refuses_oversized_messages() {
         episode: "e".repeat(64),
         bytes: 1,
     };
-    let msg =
-        ShardAnnouncement { worker: WorkerId::new("w").unwrap(), incarnation: 0, seq: 0, shards: vec![shard; 40_000] };
+    let msg = ShardAnnouncement {
+        worker: WorkerId::new("w").unwrap(),
+        incarnation: 0,
+        seq: 0,
+        sample_config: [0; 32],
+        shards: vec![shard; 40_000],
+    };
     let err = encode(&msg).unwrap_err();
     assert!(matches!(err, Error::TooLarge { kind: "ShardAnnouncement", limit: 4194304, .. }), "{err}");
 }
@@ -125,6 +130,13 @@ fn sample_shapes_are_checked_on_both_sides() {
     let err = encode(&batch).unwrap_err();
     assert!(matches!(&err, Error::Invalid { field, .. } if field == "samples[0].goal"), "{err}");
     batch.samples[0].goal.push(0);
+    // An empty goal is the in-batch-negative marker: allowed only on a negative.
+    let goal = std::mem::take(&mut batch.samples[0].goal);
+    batch.samples[0].goal_is_negative = false;
+    assert!(matches!(encode(&batch), Err(Error::Invalid { field, .. }) if field == "samples[0].goal"));
+    batch.samples[0].goal_is_negative = true;
+    encode(&batch).unwrap();
+    batch.samples[0].goal = goal;
     batch.samples[0].height = 2000;
     assert!(matches!(encode(&batch), Err(Error::Invalid { field, .. }) if field == "samples[0].height"));
 }

@@ -19,6 +19,7 @@ fn announcement(worker: &WorkerId) -> ShardAnnouncement {
         worker: worker.clone(),
         incarnation: 11,
         seq: 1,
+        sample_config: [7; 32],
         shards: vec![ShardInfo {
             shard: ShardId::from_content_hash(&hash),
             samples: 120,

@@ -45,6 +45,11 @@ pub struct ShardAnnouncement {
     pub incarnation: u64,
     /// Increases with every announcement of this incarnation; older ones are ignored.
     pub seq: u64,
+    /// Digest of the sample configuration the counts were computed under (the dataset crate's
+    /// `SampleConfig::digest`). The trainer ignores shards counted under a configuration other
+    /// than its own: their counts and sample shapes would not be what it plans and trains on.
+    #[serde(with = "serde_bytes")]
+    pub sample_config: [u8; 32],
     /// The shards.
     pub shards: Vec<ShardInfo>,
 }
@@ -63,6 +68,10 @@ impl Validate for ShardAnnouncement {
 pub struct LeaseGrant {
     /// Unique per trainer run; batches, credits and outcomes refer to it.
     pub lease: u64,
+    /// The worker process the lease is for (its announcements' `incarnation`): a worker that
+    /// restarted under the same id ignores grants meant for the process before it, whose
+    /// leases the trainer has already reassigned.
+    pub incarnation: u64,
     /// The epoch the samples belong to: the ledger accounts per epoch, and a late batch from an
     /// old epoch is recognised and dropped.
     pub epoch: u64,
@@ -119,6 +128,9 @@ impl Validate for LeaseRevoke {
 /// or reordered credit changes nothing (the worker keeps the maximum it has seen).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Credit {
+    /// The worker process the credit is for (its announcements' `incarnation`): cumulative
+    /// counts restart with a new process, so a credit meant for an earlier one is ignored.
+    pub incarnation: u64,
     /// The lease this credit is for; `None` for the worker-level budget shared by all its leases.
     pub lease: Option<u64>,
     /// Total samples granted so far in this scope (not an increment).

@@ -44,12 +44,15 @@ pub struct WireSample {
     /// F frames of CHW `u8`: `frames · 3 · height · width` bytes.
     #[serde(with = "serde_bytes")]
     pub obs: Vec<u8>,
-    /// Goal image, CHW `u8`: `3 · height · width` bytes.
+    /// Goal image, CHW `u8`: `3 · height · width` bytes; empty for a negative
+    /// (`goal_is_negative`), whose goal the trainer's loader takes from another sample of the
+    /// batch (in-batch negatives), so that a sample depends only on its own shard.
     #[serde(with = "serde_bytes")]
     pub goal: Vec<u8>,
-    /// Predicted waypoints L; `actions` holds L (dx, dy) pairs.
+    /// Predicted waypoints L; `actions` holds L (x, y) pairs.
     pub waypoints: u8,
-    /// Normalised waypoint deltas, `2 · waypoints` values, (dx, dy) interleaved.
+    /// Cumulative waypoints in the robot frame, normalised units, `2 · waypoints` values,
+    /// (x, y) interleaved.
     pub actions: Vec<f32>,
     /// Temporal distance to the goal in steps (the distance head's target).
     pub distance: u32,
@@ -89,8 +92,11 @@ impl WireSample {
         if self.obs.len() != obs {
             return bad("obs", format!("has {} bytes, shape F·3·H·W needs {obs}", self.obs.len()));
         }
-        if self.goal.len() != image {
-            return bad("goal", format!("has {} bytes, shape 3·H·W needs {image}", self.goal.len()));
+        if self.goal.len() != image && !(self.goal_is_negative && self.goal.is_empty()) {
+            return bad(
+                "goal",
+                format!("has {} bytes, shape 3·H·W needs {image} (or 0 for a negative)", self.goal.len()),
+            );
         }
         let actions = 2 * self.waypoints as usize;
         if self.actions.len() != actions {

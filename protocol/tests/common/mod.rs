@@ -75,15 +75,18 @@ pub fn wire_sample() -> impl Strategy<Value = WireSample> {
 
 fn data_messages() -> impl Strategy<Value = AnyMessage> {
     prop_oneof![
-        (id(), any::<u64>(), any::<u64>(), vec(shard_info(), 0..4)).prop_map(|(worker, incarnation, seq, shards)| {
-            AnyMessage::ShardAnnouncement(ShardAnnouncement { worker, incarnation, seq, shards })
-        }),
+        (id(), any::<u64>(), any::<u64>(), any::<[u8; 32]>(), vec(shard_info(), 0..4)).prop_map(
+            |(worker, incarnation, seq, sample_config, shards)| {
+                AnyMessage::ShardAnnouncement(ShardAnnouncement { worker, incarnation, seq, sample_config, shards })
+            }
+        ),
         (any::<u64>(), any::<u64>(), id(), proptest::sample::subsequence((0..200u32).collect::<Vec<_>>(), 1..50))
             .prop_flat_map(|(lease, epoch, shard, idx)| (Just((lease, epoch, shard)), Just(idx).prop_shuffle()))
             .prop_flat_map(|(head, indices)| (Just(head), Just(indices), any::<u64>(), any::<u64>(), 1u32..100))
             .prop_map(|((lease, epoch, shard), indices, deadline_ms, seed, max_batch_samples)| {
                 AnyMessage::LeaseGrant(LeaseGrant {
                     lease,
+                    incarnation: seed.rotate_left(7),
                     epoch,
                     shard,
                     indices,
@@ -96,8 +99,8 @@ fn data_messages() -> impl Strategy<Value = AnyMessage> {
         (any::<u64>(), id(), any::<u32>(), vec(wire_sample(), 1..3)).prop_map(|(lease, worker, seq, samples)| {
             AnyMessage::SampleBatch(SampleBatch { lease, worker, seq, samples })
         }),
-        (proptest::option::of(any::<u64>()), any::<u64>())
-            .prop_map(|(lease, granted)| AnyMessage::Credit(Credit { lease, granted })),
+        (any::<u64>(), proptest::option::of(any::<u64>()), any::<u64>())
+            .prop_map(|(incarnation, lease, granted)| AnyMessage::Credit(Credit { incarnation, lease, granted })),
         (id(), any::<u64>(), vec((any::<u64>(), any::<u64>()), 0..4), any::<u64>(), any::<u32>(), any::<u64>())
             .prop_map(|(worker, seq, l, samples_sent, queue_depth, uptime_ms)| {
                 let leases = l.into_iter().map(|(lease, sent)| LeaseProgress { lease, sent }).collect();

@@ -1,0 +1,152 @@
+//! Harness of navifleet's cross-process tests: builds and starts the real binaries as child
+//! processes, makes episode fixtures with `navifleet-worker synth`, and signals processes
+//! (SIGKILL, SIGSTOP, SIGCONT, SIGTERM) the way a cluster's failures would.
+//!
+//! Every child is killed when its [`Proc`] is dropped, so a failing test leaves nothing
+//! running; each child's stderr goes to a log file whose tail is printed on failure.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test harness: a panic is the failure report
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicU32, Ordering};
+
+/// The target folder the test binaries run from (`target/debug`).
+fn target_profile_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("current exe");
+    // target/debug/deps/<test>-<hash>
+    exe.parent().and_then(Path::parent).expect("test binary lives in target/<profile>/deps").to_path_buf()
+}
+
+/// Path of workspace binary `name`, built (once per test process) so a test never runs a stale one.
+pub fn binary(name: &str) -> PathBuf {
+    static BUILT: OnceLock<()> = OnceLock::new();
+    BUILT.get_or_init(|| {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let status = Command::new(cargo)
+            .args(["build", "--quiet", "-p", "navifleet-worker", "--bin", "navifleet-worker"])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .status()
+            .expect("run cargo build");
+        assert!(status.success(), "cargo build of the binaries failed");
+    });
+    let path = target_profile_dir().join(name);
+    assert!(path.exists(), "{} was not built", path.display());
+    path
+}
+
+/// A unique deployment name per call, so tests in one process never hear each other.
+pub fn deployment(tag: &str) -> String {
+    static N: AtomicU32 = AtomicU32::new(0);
+    format!("{tag}-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
+}
+
+/// A child process, killed on drop.
+pub struct Proc {
+    /// The name used in messages.
+    pub name: String,
+    child: Child,
+    log: PathBuf,
+}
+
+impl Proc {
+    /// Starts `bin` with `args`, stderr (and stdout) to `log_dir/<name>.log`.
+    pub fn spawn(name: &str, bin: &Path, args: &[String], log_dir: &Path) -> Self {
+        let log = log_dir.join(format!("{name}.log"));
+        let file = std::fs::File::create(&log).expect("create log");
+        let child = Command::new(bin)
+            .args(args)
+            .env("NAVIFLEET_LOG_LEVEL", "info")
+            .stdin(Stdio::null())
+            .stdout(file.try_clone().expect("dup log"))
+            .stderr(file)
+            .spawn()
+            .unwrap_or_else(|e| panic!("start {}: {e}", bin.display()));
+        Self { name: name.to_owned(), child, log }
+    }
+
+    /// The OS process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Sends `signal` (`KILL`, `STOP`, `CONT`, `TERM`, ...).
+    pub fn signal(&self, signal: &str) {
+        let status = Command::new("kill").args([format!("-{signal}"), self.pid().to_string()]).status().unwrap();
+        assert!(status.success(), "kill -{signal} {} failed", self.name);
+    }
+
+    /// SIGKILL and reap.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// Waits for exit, at most `limit`; the exit status, or `None` if it still runs.
+    pub fn wait_timeout(&mut self, limit: std::time::Duration) -> Option<std::process::ExitStatus> {
+        let start = std::time::Instant::now();
+        while start.elapsed() < limit {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                return Some(status);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        None
+    }
+
+    /// The last lines of its log.
+    pub fn log_tail(&self, lines: usize) -> String {
+        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+        let all: Vec<&str> = text.lines().collect();
+        all[all.len().saturating_sub(lines)..].join("\n")
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        // SIGKILL also ends a stopped process.
+        self.kill();
+        if std::thread::panicking() {
+            eprintln!("---- {} log (tail) ----\n{}", self.name, self.log_tail(30));
+        }
+    }
+}
+
+/// `navifleet-worker serve` for `deployment`, serving `data`, joining the hub at `endpoint`.
+pub fn spawn_worker(id: &str, deployment: &str, endpoint: &str, data: &[PathBuf], log_dir: &Path) -> Proc {
+    let mut args: Vec<String> =
+        vec!["serve".into(), "--id".into(), id.into(), "--deployment".into(), deployment.into()];
+    args.extend(["--connect".into(), endpoint.into(), "--listen".into(), "tcp/127.0.0.1:0".into()]);
+    args.extend(["--threads".into(), "1".into()]);
+    for d in data {
+        args.extend(["--data".into(), d.display().to_string()]);
+    }
+    Proc::spawn(id, &binary("navifleet-worker"), &args, log_dir)
+}
+
+/// Expert episodes from the simulator, made once per test process and shared: `groups`
+/// folders of `per_group` episodes each (different worlds per folder). Returns the folders.
+pub fn episode_groups(groups: usize, per_group: u32) -> Vec<PathBuf> {
+    static FIXTURE: OnceLock<(tempfile::TempDir, Vec<PathBuf>)> = OnceLock::new();
+    let (_, dirs) = FIXTURE.get_or_init(|| {
+        let root = tempfile::Builder::new().prefix("nf-episodes-").tempdir().expect("tempdir");
+        let dirs: Vec<PathBuf> = (0..groups)
+            .map(|g| {
+                let dir = root.path().join(format!("group-{g}"));
+                let status = Command::new(binary("navifleet-worker"))
+                    .args(["synth", "--out", &dir.display().to_string(), "--episodes", &per_group.to_string()])
+                    .args(["--episodes-per-world", "2", "--seed", &(100 * g as u64).to_string(), "--threads", "2"])
+                    .env("NAVIFLEET_LOG_LEVEL", "warn")
+                    .stdout(Stdio::null())
+                    .status()
+                    .expect("run synth");
+                assert!(status.success(), "synth failed");
+                dir
+            })
+            .collect();
+        (root, dirs)
+    });
+    assert_eq!(dirs.len(), groups, "episode_groups is made once per process with one shape");
+    dirs.clone()
+}
