@@ -14,4 +14,6 @@ export NAVIFLEET_REQUIRE_PY=1
 
 cargo fmt --all --check
 cargo clippy --workspace --all-targets -- -D warnings
+# Decoder fuzzing, bounded (protocol/tests/fuzz_decode.rs).
+export NAVIFLEET_FUZZ_SECS="${NAVIFLEET_FUZZ_SECS:-60}"
 cargo test --workspace

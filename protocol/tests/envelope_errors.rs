@@ -7,7 +7,7 @@ mod common;
 use navifleet_protocol::*;
 
 fn credit() -> Vec<u8> {
-    encode(&Credit { incarnation: 1, lease: Some(3), granted: 64 }).unwrap()
+    encode(&Credit { incarnation: 1, trainer: 9, lease: Some(3), granted: 64 }).unwrap()
 }
 
 fn header(kind: u16, body_len: u32) -> Vec<u8> {

@@ -24,8 +24,15 @@ pub fn binary(name: &str) -> PathBuf {
     static BUILT: OnceLock<()> = OnceLock::new();
     BUILT.get_or_init(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        // Build with the profile this test binary was built with (`debug` is the dev profile's
+        // folder; benches run from `release`).
+        let dir = target_profile_dir();
+        let profile = match dir.file_name().and_then(|n| n.to_str()) {
+            Some("debug") | None => "dev".to_owned(),
+            Some(other) => other.to_owned(),
+        };
         let status = Command::new(cargo)
-            .args(["build", "--quiet", "-p", "navifleet-worker", "--bin", "navifleet-worker"])
+            .args(["build", "--quiet", "--profile", &profile, "-p", "navifleet-worker", "--bin", "navifleet-worker"])
             .current_dir(env!("CARGO_MANIFEST_DIR"))
             .status()
             .expect("run cargo build");
@@ -34,6 +41,13 @@ pub fn binary(name: &str) -> PathBuf {
     let path = target_profile_dir().join(name);
     assert!(path.exists(), "{} was not built", path.display());
     path
+}
+
+/// Sends this process's `tracing` output to the test's captured output, filtered by `RUST_LOG`
+/// (default `warn`); call at the start of a test.
+pub fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_test_writer().try_init();
 }
 
 /// A unique deployment name per call, so tests in one process never hear each other.
@@ -57,7 +71,7 @@ impl Proc {
         let file = std::fs::File::create(&log).expect("create log");
         let child = Command::new(bin)
             .args(args)
-            .env("NAVIFLEET_LOG_LEVEL", "info")
+            .env("NAVIFLEET_LOG_LEVEL", std::env::var("NAVIFLEET_TEST_CHILD_LOG").unwrap_or_else(|_| "info".into()))
             .stdin(Stdio::null())
             .stdout(file.try_clone().expect("dup log"))
             .stderr(file)
@@ -131,11 +145,15 @@ pub fn episode_groups(groups: usize, per_group: u32) -> Vec<PathBuf> {
     static FIXTURE: OnceLock<(tempfile::TempDir, Vec<PathBuf>)> = OnceLock::new();
     let (_, dirs) = FIXTURE.get_or_init(|| {
         let root = tempfile::Builder::new().prefix("nf-episodes-").tempdir().expect("tempdir");
+        // Short routes (≈ 60–100 frames per episode) keep an epoch to about a thousand samples.
+        let sim_config = root.path().join("short-routes.toml");
+        std::fs::write(&sim_config, "[tasks]\nroute_length_m = [4.0, 7.0]\n").expect("write sim config");
         let dirs: Vec<PathBuf> = (0..groups)
             .map(|g| {
                 let dir = root.path().join(format!("group-{g}"));
                 let status = Command::new(binary("navifleet-worker"))
                     .args(["synth", "--out", &dir.display().to_string(), "--episodes", &per_group.to_string()])
+                    .args(["--sim-config", &sim_config.display().to_string()])
                     .args(["--episodes-per-world", "2", "--seed", &(100 * g as u64).to_string(), "--threads", "2"])
                     .env("NAVIFLEET_LOG_LEVEL", "warn")
                     .stdout(Stdio::null())

@@ -1,9 +1,9 @@
 //! `navifleet-worker`: the worker binary.
 //!
-//! Today it holds the data commands — synthesise expert demonstrations in the simulator, import
-//! GNM folders and ROS 2 bags, inspect and recover episode files, draw task pictures. The network
-//! side (`serve`: shards to the trainer, evaluation rollouts) joins later as one more subcommand
-//! and one more module.
+//! It holds the data commands — synthesise expert demonstrations in the simulator, import GNM
+//! folders and ROS 2 bags, inspect and recover episode files, draw task pictures — and the
+//! network side: `serve` streams the episode files to the trainer as shards. Evaluation
+//! rollouts join later as one more subcommand and one more module.
 //!
 //! # Layout
 //!
@@ -15,6 +15,7 @@
 //! | [`inspect`] | a human / JSON summary of one episode, optionally a PNG contact sheet |
 //! | [`recover`] | turns a cut-off `.partial` recording into a valid episode |
 //! | [`picture`] | the top-view + frame-strip picture and the topological map of one task |
+//! | [`serve`] | shards to the trainer over Zenoh: announcements, leases, credits, sample batches |
 //! | [`simargs`] | flags shared by the sim commands: `--sim-config`, scene, task, image size |
 //! | [`pool`], [`progress`], [`logging`] | the thread pool, progress bars, tracing setup |
 //!
@@ -29,6 +30,7 @@ mod picture;
 mod pool;
 mod progress;
 mod recover;
+mod serve;
 mod simargs;
 mod synth;
 
@@ -38,7 +40,7 @@ use clap::{Parser, Subcommand};
 
 /// The command line: global logging flags and one subcommand.
 #[derive(Debug, Parser)]
-#[command(name = "navifleet-worker", version, about = "navifleet worker: episode data commands")]
+#[command(name = "navifleet-worker", version, about = "navifleet worker: episode data commands and the shard server")]
 struct Cli {
     /// Log filter (e.g. `debug`, `navifleet_worker=trace`); overrides RUST_LOG. Default `info`.
     #[arg(long, global = true, env = "NAVIFLEET_LOG_LEVEL")]
@@ -62,6 +64,8 @@ enum Command {
     Recover(recover::RecoverArgs),
     /// Draw a task's top view + frame strip and save its topological map.
     Picture(picture::PictureArgs),
+    /// Serve the episodes under data directories as shards to the trainer, until SIGINT/SIGTERM.
+    Serve(serve::ServeArgs),
 }
 
 /// Runs the chosen command and returns what it prints on stdout.
@@ -72,6 +76,7 @@ fn dispatch(command: &Command) -> anyhow::Result<String> {
         Command::Inspect(args) => inspect::run(args)?.to_string(),
         Command::Recover(args) => recover::run(args)?.to_string(),
         Command::Picture(args) => picture::run(args)?.to_string(),
+        Command::Serve(args) => serve::run(args)?.to_string(),
     })
 }
 

@@ -124,13 +124,17 @@ impl Validate for LeaseRevoke {
     }
 }
 
-/// Flow control: how many samples the worker may have sent in total. Cumulative, so a duplicated
-/// or reordered credit changes nothing (the worker keeps the maximum it has seen).
+/// Flow control: how many samples the worker may have sent in total. Cumulative within one
+/// (worker process, trainer run) pair, so a duplicated or reordered credit changes nothing (the
+/// worker keeps the maximum it has seen); a credit from a new trainer run restarts the count,
+/// since that trainer cannot know what the worker sent to the one before it.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Credit {
     /// The worker process the credit is for (its announcements' `incarnation`): cumulative
     /// counts restart with a new process, so a credit meant for an earlier one is ignored.
     pub incarnation: u64,
+    /// The trainer run the credit comes from (random per loader start).
+    pub trainer: u64,
     /// The lease this credit is for; `None` for the worker-level budget shared by all its leases.
     pub lease: Option<u64>,
     /// Total samples granted so far in this scope (not an increment).

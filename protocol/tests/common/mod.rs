@@ -99,8 +99,14 @@ fn data_messages() -> impl Strategy<Value = AnyMessage> {
         (any::<u64>(), id(), any::<u32>(), vec(wire_sample(), 1..3)).prop_map(|(lease, worker, seq, samples)| {
             AnyMessage::SampleBatch(SampleBatch { lease, worker, seq, samples })
         }),
-        (any::<u64>(), proptest::option::of(any::<u64>()), any::<u64>())
-            .prop_map(|(incarnation, lease, granted)| AnyMessage::Credit(Credit { incarnation, lease, granted })),
+        (any::<u64>(), any::<u64>(), proptest::option::of(any::<u64>()), any::<u64>()).prop_map(
+            |(incarnation, trainer, lease, granted)| AnyMessage::Credit(Credit {
+                incarnation,
+                trainer,
+                lease,
+                granted
+            })
+        ),
         (id(), any::<u64>(), vec((any::<u64>(), any::<u64>()), 0..4), any::<u64>(), any::<u32>(), any::<u64>())
             .prop_map(|(worker, seq, l, samples_sent, queue_depth, uptime_ms)| {
                 let leases = l.into_iter().map(|(lease, sent)| LeaseProgress { lease, sent }).collect();

@@ -95,7 +95,7 @@ fn current_frame(s: &WireSample) -> &[u8] {
 /// A dataset sample as it travels: what a worker sends and what the in-process loader builds.
 pub fn wire_sample(shard: ShardId, index: u32, s: Sample) -> Result<WireSample> {
     let image = s.image_size.chw_len();
-    let frames = if image == 0 { 0 } else { s.obs_images.len() / image };
+    let frames = s.obs_images.len().checked_div(image).unwrap_or(0);
     let too_big = |what: &str| LoaderError::Assembly(format!("sample {}: {what} exceeds the wire format", s.id));
     Ok(WireSample {
         id: SampleRef { shard, index },

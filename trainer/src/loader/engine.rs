@@ -78,8 +78,14 @@ struct Lease {
     /// Positions it is still responsible for (leased to it, not yet received).
     pending: usize,
     last_progress: Instant,
+    /// When the worker said it sent everything (`LeaseDone`).
+    done_at: Option<Instant>,
     active: bool,
 }
+
+/// How long after `LeaseDone` the last batches may still be in flight: outcomes travel at
+/// control priority and overtake bulk batches, so "done" routinely arrives first.
+const DONE_GRACE: Duration = Duration::from_millis(1000);
 
 struct Epoch {
     number: u64,
@@ -109,6 +115,8 @@ pub(crate) struct Engine {
     workers: Workers,
     leases: HashMap<u64, Lease>,
     next_lease: u64,
+    /// This loader run's id, in credits (workers restart their counts for a new run).
+    run: u64,
     phase: Phase,
     catalogue_changed: Instant,
     last_tick: Instant,
@@ -138,6 +146,7 @@ impl Engine {
             workers: Workers::default(),
             leases: HashMap::new(),
             next_lease: lease_base,
+            run: rand::random(),
             phase: Phase::Idle,
             catalogue_changed: Instant::now(),
             last_tick: Instant::now(),
@@ -300,14 +309,13 @@ impl Engine {
                 }
             }
             AnyMessage::LeaseDone(done) if done.worker == sender => {
-                if let Some(l) = self.leases.get(&done.lease)
+                if let Some(l) = self.leases.get_mut(&done.lease)
                     && l.worker == sender
                     && l.active
-                    && l.pending > 0
                 {
-                    // Everything was sent but not everything arrived: lease the rest again.
-                    debug!(lease = done.lease, missing = l.pending, "lease done with samples missing");
-                    self.revoke(done.lease, "done with samples missing", false).await;
+                    // Batches may still be on their way (see DONE_GRACE); the tick re-leases
+                    // whatever has not arrived by then.
+                    l.done_at.get_or_insert(now);
                 }
             }
             AnyMessage::LeaseFailed(failed) if failed.worker == sender => {
@@ -440,8 +448,8 @@ impl Engine {
     async fn take_back(&mut self, worker: &WorkerId, why: &'static str, notify: bool) {
         let ids: Vec<u64> =
             self.leases.iter().filter(|(_, l)| l.active && &l.worker == worker).map(|(&id, _)| id).collect();
+        *self.stats().worker_losses.entry(why.to_owned()).or_default() += 1;
         if !ids.is_empty() {
-            *self.stats().worker_losses.entry(why.to_owned()).or_default() += 1;
             info!(worker = %worker, leases = ids.len(), "taking leases back: worker {why}");
         }
         for id in ids {
@@ -534,6 +542,7 @@ impl Engine {
                         positions: map,
                         pending: indices.len(),
                         last_progress: now,
+                        done_at: None,
                         active: true,
                     },
                 );
@@ -575,7 +584,7 @@ impl Engine {
         }
         w.credit_sent = w.credit_sent.max(granted);
         w.credit_at = Some(Instant::now());
-        let msg = Credit { incarnation, lease: None, granted: w.credit_sent };
+        let msg = Credit { incarnation, trainer: self.run, lease: None, granted: w.credit_sent };
         if let Ok(bytes) = encode(&msg) {
             self.put(TrafficClass::Control, self.keys.credit(worker), bytes).await;
         }
@@ -607,6 +616,17 @@ impl Engine {
             warn!(lease = id, "lease timed out: nothing delivered for {} ms", self.cfg.lease_timeout_ms);
             self.revoke(id, "timed out", true).await;
         }
+        let short: Vec<(u64, usize)> = self
+            .leases
+            .iter()
+            .filter(|(_, l)| l.active && l.done_at.is_some_and(|t| now.duration_since(t) > DONE_GRACE))
+            .map(|(&id, l)| (id, l.pending))
+            .collect();
+        for (id, missing) in short {
+            // Sent but never arrived (a batch lost with a broken link): lease those again.
+            warn!(lease = id, missing, "lease done but samples missing; leasing them again");
+            self.revoke(id, "done with samples missing", false).await;
+        }
         let ids: Vec<WorkerId> = self.workers.iter().filter(|(_, w)| w.eligible()).map(|(id, _)| id.clone()).collect();
         for id in ids {
             self.send_credit(&id, true).await;
@@ -618,28 +638,36 @@ impl Engine {
         }
     }
 
+    /// The epoch's failure if a needed shard has had no eligible worker for the timeout. The
+    /// error names every shard with undelivered samples that no one serves now, not just the
+    /// ones the window has reached, so the operator sees the whole loss at once.
     fn unreachable(&self, epoch: &Epoch, now: Instant) -> Option<LoaderError> {
         let limit = LoaderConfig::ms(self.cfg.unreachable_timeout_ms);
         let waited = epoch.unreachable_since.values().map(|t| now.duration_since(*t)).max()?;
         if waited < limit {
             return None;
         }
-        let shards: Vec<u32> = epoch.unreachable_since.keys().copied().collect();
-        let mut missing = 0u64;
+        let orphan: Vec<bool> =
+            epoch.catalogue.entries().iter().map(|e| !self.workers.anyone_holds(&e.shard)).collect();
+        let mut missing_per_shard = vec![0u64; orphan.len()];
         for p in epoch.ledger.base()..epoch.ledger.len() {
             if let Some(slot) = epoch.ledger.slot(p)
-                && shards.contains(&slot.shard)
+                && orphan[slot.shard as usize]
+                && !matches!(epoch.ledger.entry(p), Some(super::ledger::Entry::Received(_)))
             {
-                missing += 1;
+                missing_per_shard[slot.shard as usize] += 1;
             }
         }
-        let mut names: Vec<ShardId> =
-            shards.iter().map(|&s| epoch.catalogue.entries()[s as usize].shard.clone()).collect();
-        names.sort();
+        let shards: Vec<ShardId> = missing_per_shard
+            .iter()
+            .enumerate()
+            .filter(|(_, n)| **n > 0)
+            .map(|(i, _)| epoch.catalogue.entries()[i].shard.clone())
+            .collect();
         Some(LoaderError::ShardsUnreachable {
             epoch: epoch.number,
-            shards: names,
-            missing,
+            shards,
+            missing: missing_per_shard.iter().sum(),
             waited_ms: u64::try_from(waited.as_millis()).unwrap_or(u64::MAX),
         })
     }

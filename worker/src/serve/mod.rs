@@ -1,0 +1,148 @@
+//! `serve`: the worker's side of the training data plane (docs/data-plane.md, "Worker"). It
+//! announces the episode files under its data directories as shards, builds exactly the
+//! samples the trainer leases, and sends them in batches as far as the trainer's credit allows,
+//! until SIGINT or SIGTERM.
+//!
+//! | file | concept |
+//! |---|---|
+//! | `mod.rs` | flags, the report, wiring: config → scan → runtime → session → serve |
+//! | [`config`] | defaults < `--config` TOML < flags, validated |
+//! | [`shards`] | scanning, hashing and indexing the episode files |
+//! | [`leases`] | the lease table: grants, credits, revokes, the bounded queue (no I/O) |
+//! | [`builder`] | the threads that build samples (JPEG decoding happens there, off the runtime) |
+//! | [`net`] | the Zenoh side: token, announcements, subscribers, sender, heartbeat |
+
+mod builder;
+mod config;
+mod leases;
+mod net;
+mod shards;
+
+use std::fmt;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use navifleet_dataset::DatasetConfig;
+use navifleet_protocol::NetworkArgs;
+use tokio::signal::unix::{SignalKind, signal};
+
+use config::ServeConfig;
+use shards::Catalogue;
+
+/// Flags of `serve`; each overrides the `--config` file's value, which overrides the default.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeArgs {
+    /// Serve config (TOML: top-level settings, `[sample]`, `[network]`; see worker/config/serve.toml).
+    #[arg(long, value_name = "FILE", env = "NAVIFLEET_SERVE_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Data directory (or episode file), scanned recursively for `*.mcap`; repeatable or
+    /// comma-separated. At least one, from here or the config file.
+    #[arg(long = "data", value_name = "DIR", env = "NAVIFLEET_SERVE_DATA", value_delimiter = ',')]
+    pub data: Vec<PathBuf>,
+    /// Worker id (`[A-Za-z0-9_-]{1,64}`). Default: `<hostname>-<pid>`.
+    #[arg(long, value_name = "ID", env = "NAVIFLEET_WORKER_ID")]
+    pub id: Option<String>,
+    /// Sample-building threads. Default: every core.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096), env = "NAVIFLEET_THREADS")]
+    pub threads: Option<u32>,
+    /// Shard announcement period, milliseconds. Default 1000.
+    #[arg(long, value_name = "MS", env = "NAVIFLEET_SERVE_ANNOUNCE_INTERVAL_MS")]
+    pub announce_interval_ms: Option<u64>,
+    /// Heartbeat period, milliseconds. Default 250.
+    #[arg(long, value_name = "MS", env = "NAVIFLEET_SERVE_HEARTBEAT_MS")]
+    pub heartbeat_ms: Option<u64>,
+    /// Samples being built or waiting for credit, at most. Default 256.
+    #[arg(long, value_name = "N", env = "NAVIFLEET_SERVE_MAX_QUEUED_SAMPLES")]
+    pub max_queued_samples: Option<usize>,
+    /// Decoded-frame cache of the whole worker, MiB, split over the threads. Default 256.
+    #[arg(long, value_name = "MIB", env = "NAVIFLEET_SERVE_FRAME_CACHE_MB")]
+    pub frame_cache_mb: Option<usize>,
+    /// Leases held at once (1..=256); more are refused as retryable. Default 64.
+    #[arg(long, value_name = "N", env = "NAVIFLEET_SERVE_MAX_LEASES")]
+    pub max_leases: Option<usize>,
+    /// Network settings.
+    #[command(flatten)]
+    pub net: NetworkArgs,
+}
+
+/// What a serving run did, printed when it stops.
+#[derive(Debug)]
+pub struct ServeReport {
+    /// The worker id.
+    pub id: String,
+    /// Shards served.
+    pub shards: usize,
+    /// What happened.
+    served: net::Served,
+}
+
+impl fmt::Display for ServeReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let c = &self.served.counters;
+        write!(
+            f,
+            "serve: worker {} stopped after {:.1} s; {} shards; {} leases ({} done, {} failed, {} revoked); \
+             {} samples in {} batches; {} malformed messages dropped",
+            self.id,
+            self.served.uptime.as_secs_f64(),
+            self.shards,
+            c.leases_accepted,
+            c.leases_done,
+            c.leases_failed,
+            c.leases_revoked,
+            c.samples_sent,
+            c.batches_sent,
+            self.served.malformed
+        )
+    }
+}
+
+/// Runs `serve` until SIGINT or SIGTERM.
+pub fn run(args: &ServeArgs) -> Result<ServeReport> {
+    let config = ServeConfig::resolve(args)?;
+    // Zenoh runs its own runtimes; this one only drives the worker's few tasks.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("nf-serve")
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    runtime.block_on(serve(config))
+}
+
+async fn serve(config: ServeConfig) -> Result<ServeReport> {
+    // Registered before the (possibly long) scan, so a stop request during it is not lost.
+    let shutdown = shutdown_signal()?;
+    let dataset = DatasetConfig {
+        sample: config.sample.clone(),
+        frame_cache_bytes: config.frame_cache_bytes_per_thread,
+        ..DatasetConfig::default()
+    };
+    let (data, threads) = (config.data.clone(), config.threads);
+    let catalogue = tokio::task::spawn_blocking(move || Catalogue::scan(&data, dataset, threads))
+        .await
+        .context("scanning the data directories")??;
+    tracing::info!(
+        shards = catalogue.shards.len(),
+        samples = catalogue.samples(),
+        skipped = catalogue.skipped,
+        "indexed {}",
+        config.data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+    );
+    let shards = catalogue.shards.len();
+    let session = navifleet_protocol::open_session(&config.network).await.context("opening the Zenoh session")?;
+    let served = net::serve(&config, catalogue, session, shutdown).await?;
+    Ok(ServeReport { id: config.id.to_string(), shards, served })
+}
+
+/// Resolves on the first SIGINT or SIGTERM, naming it.
+fn shutdown_signal() -> Result<impl std::future::Future<Output = &'static str>> {
+    let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
+    let mut int = signal(SignalKind::interrupt()).context("installing the SIGINT handler")?;
+    Ok(async move {
+        tokio::select! {
+            _ = term.recv() => "SIGTERM",
+            _ = int.recv() => "SIGINT",
+        }
+    })
+}
