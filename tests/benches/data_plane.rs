@@ -4,8 +4,8 @@
 //! data-wait fraction while it trains the `small` policy from one worker.
 //!
 //! `cargo bench -p navifleet-tests --bench data_plane -- [--quick] [--reps N] [--episodes N]
-//! [--workers 1,2,4] [--train-steps N] [--out DIR]`. Medians over the repetitions (each one
-//! epoch); results also go to `<out>/data_plane.md` and `.csv` (default
+//! [--workers 1,2,4] [--train-steps N] [--out DIR]`. Medians over the warm repetitions
+//! (each one epoch; epoch 0 is reported on its own as the cold one); results also go to `<out>/data_plane.md` and `.csv` (default
 //! `target/navifleet-bench`). Worker processes share this machine's cores with the trainer: read
 //! the per-core column against the core count printed in the header.
 
@@ -48,9 +48,9 @@ struct Args {
     /// Training steps of the data-wait measurement (0 skips it).
     #[arg(long, default_value_t = 20)]
     train_steps: usize,
-    /// Where the tables go.
-    #[arg(long, default_value = "target/navifleet-bench")]
-    out: PathBuf,
+    /// Where the tables go. Default: `target/navifleet-bench` of the workspace.
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// Passed by `cargo bench`.
     #[arg(long, hide = true)]
     bench: bool,
@@ -71,9 +71,10 @@ fn median(mut v: Vec<Rate>) -> Rate {
     v[v.len() / 2]
 }
 
-fn local_rate(dirs: &[PathBuf], threads: usize, epoch: u64) -> Rate {
-    let mut l = LocalLoader::open(dirs, DatasetConfig::default(), loader_config(1), threads).unwrap();
+fn local_rate(l: &mut LocalLoader, epoch: u64) -> Rate {
     l.begin(&LoaderState::fresh(0, epoch)).unwrap();
+    // Timed from the first batch on: the pipeline fill is reported by the data-wait figure.
+    let _ = l.next_batch().unwrap();
     let start = Instant::now();
     let (mut n, mut bytes) = (0usize, 0usize);
     while let Some(b) = l.next_batch().unwrap() {
@@ -104,6 +105,7 @@ async fn cluster(dirs: &[PathBuf], workers: usize) -> Cluster {
 
 async fn zenoh_rate(c: &mut Cluster, epoch: u64) -> Rate {
     c.loader.begin(&LoaderState::fresh(0, epoch)).await.unwrap();
+    let _ = c.loader.next_batch().await.unwrap();
     let start = Instant::now();
     let (mut n, mut bytes) = (0usize, 0usize);
     while let Some(b) = c.loader.next_batch().await.unwrap() {
@@ -186,36 +188,66 @@ async fn main() {
     writeln!(md, "# Data plane: Zenoh loopback vs in-process\n").unwrap();
     writeln!(
         md,
-        "{samples} samples per epoch (96×96, 4 frames + goal), {} shards; {cores} cores; medians of {} epoch(s); \
-         each worker process builds with one thread.\n",
+        "{samples} samples per epoch (96×96, 4 frames + goal), {} shards; {cores} cores; warm figures are \
+         medians of {} epoch(s), each timed from its first batch on; each worker process builds with one \
+         thread.\n",
         LocalLoader::open(&dirs, DatasetConfig::default(), loader_config(1), 1).unwrap().catalogue().entries().len(),
         args.reps
     )
     .unwrap();
-    writeln!(md, "| builders | in-process samples/s | MB/s | Zenoh samples/s | MB/s | Zenoh / in-process |").unwrap();
-    writeln!(md, "|---:|---:|---:|---:|---:|---:|").unwrap();
-    let mut csv =
-        String::from("builders,local_samples_per_s,local_mb_per_s,zenoh_samples_per_s,zenoh_mb_per_s,ratio\n");
+    writeln!(
+        md,
+        "Epoch 0 is *cold* (every frame decoded from JPEG); later epochs are *warm* (decoded frames in \
+         the builders' caches, as in a long run whose data fits the cache). Both paths use the same \
+         builder code, files, order and cache size per builder.\n"
+    )
+    .unwrap();
+    writeln!(
+        md,
+        "| builders | cold in-process samples/s | cold Zenoh samples/s | cold ratio | warm in-process samples/s \
+         (MB/s) | warm Zenoh samples/s (MB/s) | warm ratio |"
+    )
+    .unwrap();
+    writeln!(md, "|---:|---:|---:|---:|---:|---:|---:|").unwrap();
+    let mut csv = String::from(
+        "builders,cold_local_samples_per_s,cold_zenoh_samples_per_s,warm_local_samples_per_s,warm_local_mb_per_s,\
+         warm_zenoh_samples_per_s,warm_zenoh_mb_per_s\n",
+    );
     for &k in &args.workers {
-        let local = median((0..args.reps).map(|r| local_rate(&dirs, k, r as u64)).collect());
+        let mut l = LocalLoader::open(&dirs, DatasetConfig::default(), loader_config(1), k).unwrap();
+        let local_cold = local_rate(&mut l, 0);
+        let local = median((1..=args.reps).map(|r| local_rate(&mut l, r as u64)).collect());
+        drop(l);
         let mut c = cluster(&dirs, k).await;
+        let zenoh_cold = zenoh_rate(&mut c, 0).await;
         let mut rates = Vec::new();
-        for r in 0..args.reps {
+        for r in 1..=args.reps {
             rates.push(zenoh_rate(&mut c, r as u64).await);
         }
         drop(c);
         let zenoh = median(rates);
-        let ratio = zenoh.samples_per_s / local.samples_per_s;
         let line = format!(
-            "| {k} | {:.0} | {:.1} | {:.0} | {:.1} | {ratio:.2} |",
-            local.samples_per_s, local.mb_per_s, zenoh.samples_per_s, zenoh.mb_per_s
+            "| {k} | {:.0} | {:.0} | {:.2} | {:.0} ({:.0}) | {:.0} ({:.0}) | {:.2} |",
+            local_cold.samples_per_s,
+            zenoh_cold.samples_per_s,
+            zenoh_cold.samples_per_s / local_cold.samples_per_s,
+            local.samples_per_s,
+            local.mb_per_s,
+            zenoh.samples_per_s,
+            zenoh.mb_per_s,
+            zenoh.samples_per_s / local.samples_per_s
         );
         println!("{line}");
         writeln!(md, "{line}").unwrap();
         writeln!(
             csv,
-            "{k},{:.1},{:.2},{:.1},{:.2},{ratio:.3}",
-            local.samples_per_s, local.mb_per_s, zenoh.samples_per_s, zenoh.mb_per_s
+            "{k},{:.1},{:.1},{:.1},{:.2},{:.1},{:.2}",
+            local_cold.samples_per_s,
+            zenoh_cold.samples_per_s,
+            local.samples_per_s,
+            local.mb_per_s,
+            zenoh.samples_per_s,
+            zenoh.mb_per_s
         )
         .unwrap();
     }
@@ -231,8 +263,10 @@ async fn main() {
         println!("{line}");
         writeln!(md, "{line}").unwrap();
     }
-    std::fs::create_dir_all(&args.out).unwrap();
-    std::fs::write(args.out.join("data_plane.md"), &md).unwrap();
-    std::fs::write(args.out.join("data_plane.csv"), &csv).unwrap();
-    println!("\nwritten: {}", args.out.join("data_plane.md").display());
+    let out =
+        args.out.clone().unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/navifleet-bench"));
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("data_plane.md"), &md).unwrap();
+    std::fs::write(out.join("data_plane.csv"), &csv).unwrap();
+    println!("\nwritten: {}", out.join("data_plane.md").display());
 }

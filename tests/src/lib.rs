@@ -50,6 +50,14 @@ pub fn init_logging() {
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_test_writer().try_init();
 }
 
+/// Runs the cross-process tests of one binary one at a time: each starts several processes,
+/// and on a small CI machine four such tests at once would starve each other's heartbeats and
+/// measure the machine instead of navifleet. Hold the guard for the whole test.
+pub fn exclusive() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 /// A unique deployment name per call, so tests in one process never hear each other.
 pub fn deployment(tag: &str) -> String {
     static N: AtomicU32 = AtomicU32::new(0);
@@ -132,7 +140,7 @@ pub fn spawn_worker(id: &str, deployment: &str, endpoint: &str, data: &[PathBuf]
     let mut args: Vec<String> =
         vec!["serve".into(), "--id".into(), id.into(), "--deployment".into(), deployment.into()];
     args.extend(["--connect".into(), endpoint.into(), "--listen".into(), "tcp/127.0.0.1:0".into()]);
-    args.extend(["--threads".into(), "1".into()]);
+    args.extend(["--threads".into(), "1".into(), "--exit-with-parent".into()]);
     for d in data {
         args.extend(["--data".into(), d.display().to_string()]);
     }

@@ -5,7 +5,11 @@
 //! for byte — which is exactly-once delivery, the deterministic order, and worker-independent
 //! samples in one comparison.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a panic is the failure report
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+// test code: a panic is the failure report
+// Each test holds `exclusive()` (a std mutex) across its awaits on purpose: the tests run on
+// separate runtimes and threads, and the lock only serialises them.
+#![allow(clippy::await_holding_lock)]
 
 use std::collections::HashSet;
 use std::path::PathBuf;
@@ -16,7 +20,7 @@ use std::time::{Duration, Instant};
 use navifleet_dataset::{DatasetConfig, SampleConfig};
 use navifleet_protocol::testkit::Loopback;
 use navifleet_protocol::{Deployment, Keys, TrafficClass, WorkerId, ztimeout};
-use navifleet_tests::{Proc, deployment, episode_groups, spawn_worker};
+use navifleet_tests::{Proc, deployment, episode_groups, exclusive, spawn_worker};
 use navifleet_trainer::loader::{Batch, DistributedLoader, LoaderConfig, LoaderError, LoaderState, LocalLoader};
 
 /// Three folders of four episodes (different worlds each).
@@ -111,6 +115,7 @@ async fn drain(loader: &mut DistributedLoader, step: Duration, mut each: impl Fn
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn three_workers_one_killed_one_joining_deliver_every_sample_once() {
+    let _one_at_a_time = exclusive();
     let g = groups();
     let want = local_epoch(&g, 0);
     let t = Trainer::start("kill").await;
@@ -143,6 +148,7 @@ async fn three_workers_one_killed_one_joining_deliver_every_sample_once() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_frozen_worker_is_detected_within_3_s_and_its_leases_reassigned() {
+    let _one_at_a_time = exclusive();
     let g = groups();
     let want = local_epoch(&g, 1);
     let t = Trainer::start("stop").await;
@@ -185,6 +191,7 @@ async fn a_frozen_worker_is_detected_within_3_s_and_its_leases_reassigned() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_worker_and_three_give_the_same_order_and_resume_continues_it() {
+    let _one_at_a_time = exclusive();
     let g = groups();
     let want = local_epoch(&g, 2);
 
@@ -251,6 +258,7 @@ async fn one_worker_and_three_give_the_same_order_and_resume_continues_it() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_epoch_whose_shards_lose_every_worker_fails_naming_them() {
+    let _one_at_a_time = exclusive();
     let g = groups();
     let t = Trainer::start("lost").await;
     let _keep = t.worker("keep", &[g[0].clone()]);

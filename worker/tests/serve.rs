@@ -568,3 +568,31 @@ async fn announces_when_the_trainer_appears_and_drops_leases_when_it_leaves() {
     w.send_credit(None, 100).await;
     w.no_batch_for(Duration::from_millis(500)).await;
 }
+
+#[test]
+fn exit_with_parent_stops_an_orphaned_worker() {
+    let f = fixture();
+    let bin = env!("CARGO_BIN_EXE_navifleet-worker");
+    // `sh` starts the worker in the background, prints its pid and exits a moment later: the
+    // worker is re-parented and must notice.
+    let script = format!(
+        "{bin} serve --data {} --config {} --id w-orphan --deployment orphan-{} --no-connect \
+         --listen tcp/127.0.0.1:0 --threads 1 --exit-with-parent >/dev/null 2>&1 & echo $!; sleep 0.5",
+        s(&f.data),
+        s(&f.config),
+        std::process::id()
+    );
+    let out = Command::new("sh").args(["-c", &script]).output().unwrap();
+    let pid = String::from_utf8(out.stdout).unwrap().trim().to_owned();
+    assert!(!pid.is_empty(), "no pid printed");
+    let alive = || Command::new("kill").args(["-0", &pid]).stderr(Stdio::null()).status().unwrap().success();
+    let orphaned = Instant::now();
+    while alive() && orphaned.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let still = alive();
+    if still {
+        let _ = Command::new("kill").args(["-KILL", &pid]).status();
+    }
+    assert!(!still, "the orphaned worker still runs after {:?}", orphaned.elapsed());
+}

@@ -92,6 +92,8 @@ pub struct ServeConfig {
     pub sample: SampleConfig,
     /// The Zenoh session.
     pub network: NetworkConfig,
+    /// Stop when the parent process exits (`--exit-with-parent`; flag only).
+    pub exit_with_parent: bool,
 }
 
 impl ServeConfig {
@@ -126,6 +128,7 @@ impl ServeConfig {
             max_leases: args.max_leases.or(file.max_leases).unwrap_or(DEFAULT_MAX_LEASES),
             sample: file.sample,
             network,
+            exit_with_parent: args.exit_with_parent,
         };
         config.validate()?;
         Ok(config)

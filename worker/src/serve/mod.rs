@@ -60,6 +60,10 @@ pub struct ServeArgs {
     /// Leases held at once (1..=256); more are refused as retryable. Default 64.
     #[arg(long, value_name = "N", env = "NAVIFLEET_SERVE_MAX_LEASES")]
     pub max_leases: Option<usize>,
+    /// Stop when the process that started this one exits (for supervisors and test harnesses
+    /// that may die without a chance to stop their children).
+    #[arg(long, env = "NAVIFLEET_SERVE_EXIT_WITH_PARENT")]
+    pub exit_with_parent: bool,
     /// Network settings.
     #[command(flatten)]
     pub net: NetworkArgs,
@@ -112,7 +116,7 @@ pub fn run(args: &ServeArgs) -> Result<ServeReport> {
 
 async fn serve(config: ServeConfig) -> Result<ServeReport> {
     // Registered before the (possibly long) scan, so a stop request during it is not lost.
-    let shutdown = shutdown_signal()?;
+    let shutdown = shutdown_signal(config.exit_with_parent)?;
     let dataset = DatasetConfig {
         sample: config.sample.clone(),
         frame_cache_bytes: config.frame_cache_bytes_per_thread,
@@ -135,14 +139,26 @@ async fn serve(config: ServeConfig) -> Result<ServeReport> {
     Ok(ServeReport { id: config.id.to_string(), shards, served })
 }
 
-/// Resolves on the first SIGINT or SIGTERM, naming it.
-fn shutdown_signal() -> Result<impl std::future::Future<Output = &'static str>> {
+/// Resolves on the first SIGINT or SIGTERM, naming it, or (with `watch_parent`) when the parent
+/// process is gone (this process was re-parented).
+fn shutdown_signal(watch_parent: bool) -> Result<impl std::future::Future<Output = &'static str>> {
     let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
     let mut int = signal(SignalKind::interrupt()).context("installing the SIGINT handler")?;
+    let parent = std::os::unix::process::parent_id();
     Ok(async move {
+        let orphaned = async {
+            if !watch_parent {
+                return std::future::pending().await;
+            }
+            let mut tick = tokio::time::interval(std::time::Duration::from_millis(250));
+            while std::os::unix::process::parent_id() == parent {
+                tick.tick().await;
+            }
+        };
         tokio::select! {
             _ = term.recv() => "SIGTERM",
             _ = int.recv() => "SIGINT",
+            () = orphaned => "the parent process exited",
         }
     })
 }
