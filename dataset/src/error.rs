@@ -174,6 +174,15 @@ pub enum Error {
         /// The number of items.
         len: usize,
     },
+
+    /// A sample cannot travel in the data plane's wire format (feature `wire`).
+    #[error("sample {sample} cannot be sent: {reason}")]
+    Wire {
+        /// The sample (`episode@curr`).
+        sample: String,
+        /// What is out of bounds.
+        reason: String,
+    },
 }
 
 impl Error {

@@ -23,6 +23,7 @@
 //! sample.rs           SampleConfig, Sample, plan(): one sample exactly as the reference
 //! index.rs            DatasetIndex: samples and goal frames over episodes, no images
 //! cache.rs            byte-budgeted LRU of decoded frames
+//! wire.rs             (feature `wire`) Sample::into_wire: the data plane's wire layout
 //! dataset.rs          Dataset: len(), get(index, epoch), fork() per thread
 //! import/             outside data in: GNM folders (gnm.rs, pickle.rs, numpy.rs), ROS 2 bags
 //!                     (rosbag.rs, resample.rs)
@@ -51,6 +52,8 @@ mod mcapio;
 pub mod resize;
 pub mod sample;
 pub mod transform;
+#[cfg(feature = "wire")]
+mod wire;
 
 pub mod episode;
 pub mod import;

@@ -1,8 +1,7 @@
 //! Batches: samples in epoch order, with in-batch negatives filled, ready for the policy.
 
-use navifleet_dataset::Sample;
 use navifleet_policy::processor::HostBatch;
-use navifleet_protocol::{SampleRef, ShardId, WireSample};
+use navifleet_protocol::WireSample;
 
 use super::error::{LoaderError, Result};
 
@@ -92,30 +91,10 @@ fn current_frame(s: &WireSample) -> &[u8] {
     &s.obs[s.obs.len().saturating_sub(image)..]
 }
 
-/// A dataset sample as it travels: what a worker sends and what the in-process loader builds.
-pub fn wire_sample(shard: ShardId, index: u32, s: Sample) -> Result<WireSample> {
-    let image = s.image_size.chw_len();
-    let frames = s.obs_images.len().checked_div(image).unwrap_or(0);
-    let too_big = |what: &str| LoaderError::Assembly(format!("sample {}: {what} exceeds the wire format", s.id));
-    Ok(WireSample {
-        id: SampleRef { shard, index },
-        frames: u8::try_from(frames).map_err(|_| too_big("frames"))?,
-        height: u16::try_from(s.image_size.height).map_err(|_| too_big("height"))?,
-        width: u16::try_from(s.image_size.width).map_err(|_| too_big("width"))?,
-        waypoints: u8::try_from(s.actions.len() / 2).map_err(|_| too_big("waypoints"))?,
-        obs: s.obs_images,
-        goal: s.goal_image,
-        actions: s.actions,
-        distance: s.distance,
-        goal_is_negative: s.goal_is_negative,
-        action_mask: s.action_mask,
-        action_category: s.action_category,
-        goal_pos: s.goal_pos,
-    })
-}
-
 #[cfg(test)]
 mod tests {
+    use navifleet_protocol::{SampleRef, ShardId};
+
     use super::*;
 
     pub(crate) fn sample(shard: u8, index: u32, negative: bool, fill: u8) -> WireSample {

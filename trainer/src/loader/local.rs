@@ -10,9 +10,9 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
 use navifleet_dataset::{Dataset, DatasetConfig, file_sha256, find_episodes};
-use navifleet_protocol::{ShardId, WireSample};
+use navifleet_protocol::{SampleRef, ShardId, WireSample};
 
-use super::batch::{Batch, wire_sample};
+use super::batch::Batch;
 use super::config::LoaderConfig;
 use super::engine::EpochInfo;
 use super::error::{LoaderError, Result};
@@ -260,7 +260,7 @@ fn build_loop(jobs: &Mutex<Receiver<Job>>, done: &SyncSender<Built>, ds: &mut Da
         let sample = ds
             .shard_sample(job.episode, job.local, job.seed, job.epoch)
             .map_err(LoaderError::from)
-            .and_then(|s| wire_sample(job.shard, job.index, s));
+            .and_then(|s| Ok(s.into_wire(SampleRef { shard: job.shard, index: job.index })?));
         if done.send(Built { generation: job.generation, position: job.position, sample }).is_err() {
             return;
         }

@@ -36,7 +36,7 @@ use tokio::sync::{mpsc, oneshot};
 use navifleet_dataset::SampleConfig;
 use navifleet_protocol::Keys;
 
-pub use batch::{Batch, wire_sample};
+pub use batch::Batch;
 pub use config::LoaderConfig;
 pub use engine::{EpochInfo, Shape};
 pub use error::{LoaderError, Result};

@@ -10,8 +10,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
 use anyhow::{Context, Result};
-use navifleet_dataset::{Dataset, Sample};
-use navifleet_protocol::messages::sample::{MAX_FRAMES, MAX_WAYPOINTS};
+use navifleet_dataset::Dataset;
 use navifleet_protocol::{SampleRef, WireSample};
 
 use super::leases::{BuildFailure, LeaseTable, Outgoing, Work};
@@ -149,107 +148,39 @@ pub fn build(ds: &mut Dataset, w: &Work) -> Result<WireSample, BuildFailure> {
         retryable: matches!(e, navifleet_dataset::Error::Io { .. }),
         reason: e.to_string(),
     })?;
-    to_wire(sample, SampleRef { shard: w.shard.clone(), index: w.index })
-}
-
-/// A dataset sample in the wire layout, checked against the wire format's bounds so that a
-/// batch of such samples always encodes.
-pub fn to_wire(s: Sample, id: SampleRef) -> Result<WireSample, BuildFailure> {
-    let bad = |reason: String| BuildFailure { reason, retryable: false };
-    let image = s.image_size.chw_len();
-    let (height, width) = (u16::try_from(s.image_size.height), u16::try_from(s.image_size.width));
-    let (Ok(height), Ok(width)) = (height, width) else {
-        return Err(bad(format!("image size {}x{} is too large", s.image_size.width, s.image_size.height)));
-    };
-    let frames = if image > 0 && s.obs_images.len().is_multiple_of(image) { s.obs_images.len() / image } else { 0 };
-    let frames = u8::try_from(frames).ok().filter(|f| (1..=MAX_FRAMES).contains(f));
-    let Some(frames) = frames else {
-        return Err(bad(format!("{} observation bytes are not 1..={MAX_FRAMES} frames", s.obs_images.len())));
-    };
-    let waypoints = u8::try_from(s.actions.len() / 2).ok().filter(|w| (1..=MAX_WAYPOINTS).contains(w));
-    let Some(waypoints) = waypoints.filter(|_| s.actions.len().is_multiple_of(2)) else {
-        return Err(bad(format!("{} action values are not 1..={MAX_WAYPOINTS} waypoints", s.actions.len())));
-    };
-    if !(s.goal_image.len() == image || s.goal_is_negative && s.goal_image.is_empty()) {
-        return Err(bad(format!("goal image has {} bytes, expected {image}", s.goal_image.len())));
-    }
-    if !s.actions.iter().chain(&s.goal_pos).all(|v| v.is_finite()) {
-        return Err(bad("actions or goal position are not finite (bad odometry)".into()));
-    }
-    if !(0.0..=1.0).contains(&s.action_mask) {
-        return Err(bad(format!("action mask {} is outside [0, 1]", s.action_mask)));
-    }
-    Ok(WireSample {
-        id,
-        frames,
-        height,
-        width,
-        obs: s.obs_images,
-        goal: s.goal_image,
-        waypoints,
-        actions: s.actions,
-        distance: s.distance,
-        goal_is_negative: s.goal_is_negative,
-        action_mask: s.action_mask,
-        action_category: s.action_category,
-        goal_pos: s.goal_pos,
-    })
+    sample
+        .into_wire(SampleRef { shard: w.shard.clone(), index: w.index })
+        .map_err(|e| BuildFailure { reason: e.to_string(), retryable: false })
 }
 
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
 
-    use navifleet_dataset::{ImageSize, SampleId};
-    use navifleet_protocol::{SampleBatch, ShardId, WorkerId, decode, encode};
+    use navifleet_dataset::{ImageSize, Sample, SampleId};
+    use navifleet_protocol::{SampleBatch, ShardId, WorkerId, encode};
 
     use super::*;
 
-    fn sample(negative: bool) -> Sample {
-        let size = ImageSize { width: 4, height: 3 };
-        Sample {
-            id: SampleId { episode_id: "e".into(), curr: 3 },
-            obs_images: vec![1; 4 * size.chw_len()],
-            goal_image: if negative { vec![] } else { vec![2; size.chw_len()] },
-            image_size: size,
-            actions: vec![0.5; 16],
-            distance: 20,
-            goal_is_negative: negative,
-            action_mask: 0.0,
-            action_category: 2,
-            goal_pos: [1.0, -1.0],
-        }
-    }
-
-    fn id() -> SampleRef {
-        SampleRef { shard: ShardId::from_content_hash(&[3; 32]), index: 7 }
-    }
-
     #[test]
-    fn samples_convert_and_encode() {
+    fn the_size_estimate_bounds_the_encoded_batch() {
+        let size = ImageSize { width: 4, height: 3 };
         for negative in [false, true] {
-            let w = to_wire(sample(negative), id()).unwrap();
-            assert_eq!((w.frames, w.height, w.width, w.waypoints), (4, 3, 4, 8));
-            assert_eq!(w.goal.is_empty(), negative);
+            let s = Sample {
+                id: SampleId { episode_id: "e".into(), curr: 3 },
+                obs_images: vec![1; 4 * size.chw_len()],
+                goal_image: if negative { vec![] } else { vec![2; size.chw_len()] },
+                image_size: size,
+                actions: vec![0.5; 16],
+                distance: 20,
+                goal_is_negative: negative,
+                action_mask: 0.0,
+                action_category: 2,
+                goal_pos: [1.0, -1.0],
+            };
+            let w = s.into_wire(SampleRef { shard: ShardId::from_content_hash(&[3; 32]), index: 7 }).unwrap();
             let batch = SampleBatch { lease: 1, worker: WorkerId::new("w").unwrap(), seq: 0, samples: vec![w] };
             assert!(super::super::leases::wire_size(&batch.samples[0]) >= encode(&batch).unwrap().len() - 16);
-            assert_eq!(decode::<SampleBatch>(&encode(&batch).unwrap()).unwrap(), batch);
         }
-    }
-
-    #[test]
-    fn bad_samples_are_refused_not_sent() {
-        let mut s = sample(false);
-        s.actions[3] = f32::NAN;
-        assert!(to_wire(s, id()).unwrap_err().reason.contains("finite"));
-        let mut s = sample(false);
-        s.goal_image.clear();
-        assert!(to_wire(s, id()).unwrap_err().reason.contains("goal"));
-        let mut s = sample(false);
-        s.obs_images.push(0);
-        assert!(to_wire(s, id()).unwrap_err().reason.contains("frames"));
-        let mut s = sample(false);
-        s.actions.clear();
-        assert!(!to_wire(s, id()).unwrap_err().retryable);
     }
 }
