@@ -281,3 +281,26 @@ async fn an_epoch_whose_shards_lose_every_worker_fails_naming_them() {
     assert_eq!(shards.len(), lost, "every episode of the lost folder is named");
     assert!(*missing > 0);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_synchronous_training_loop_can_use_the_blocking_api() {
+    let _one_at_a_time = exclusive();
+    let g = groups();
+    let want = local_epoch(&g[..1], 3);
+    let t = Trainer::start("blocking").await;
+    let _w = t.worker("b1", &g[..1]);
+    let mut loader = t.loader(loader_config(1));
+    // A plain thread, as a Burn training loop would be: no runtime context there.
+    let got = std::thread::spawn(move || {
+        loader.blocking_begin(&LoaderState::fresh(11, 3)).unwrap();
+        let mut out = Vec::new();
+        while let Some(b) = loader.blocking_next_batch().unwrap() {
+            out.push(b);
+        }
+        (out, loader.state())
+    });
+    let (got, state) =
+        ztimeout!(Duration::from_secs(60), tokio::task::spawn_blocking(move || got.join().unwrap())).unwrap();
+    assert_same_epoch(&got, &want);
+    assert!(state.epoch_done() && state.continuation() == LoaderState::fresh(11, 4));
+}
