@@ -493,6 +493,9 @@ impl Engine {
     /// Leases unleased positions of the window to workers with room.
     async fn lease_out(&mut self) {
         let Phase::Running(epoch) = &mut self.phase else { return };
+        if epoch.ledger.unleased().next().is_none() {
+            return; // the common case after a delivery: nothing to lease, nothing to allocate
+        }
         // Group unleased positions by shard, in window order.
         let mut groups: BTreeMap<u64, (u32, Vec<u64>)> = BTreeMap::new();
         let mut first_of: HashMap<u32, u64> = HashMap::new();
@@ -751,8 +754,9 @@ impl Engine {
         let info = EpochInfo { epoch, samples, shards: catalogue.entries().len(), catalogue: digest, start };
         info!(epoch, samples, shards = info.shards, start, "epoch starts");
         let ledger = Ledger::new(order, start, self.cfg.window);
-        // Leases of an earlier epoch are void.
-        self.leases.retain(|_, l| l.active && l.epoch == epoch);
+        // Every earlier lease refers to positions of another ledger: void them all (late
+        // batches of them are counted as duplicates), and with them every worker's backlog.
+        self.leases.clear();
         for (_, w) in self.workers.iter_mut() {
             w.outstanding = 0;
         }

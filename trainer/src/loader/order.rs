@@ -56,11 +56,6 @@ impl Catalogue {
         self.entries.is_empty()
     }
 
-    /// Index of `shard` in [`Catalogue::entries`].
-    pub fn position(&self, shard: &ShardId) -> Option<usize> {
-        self.entries.binary_search_by(|e| e.shard.as_str().cmp(shard.as_str())).ok()
-    }
-
     /// sha256 over the sorted entries: a resumed run checks it sees the catalogue it saved.
     pub fn digest(&self) -> [u8; 32] {
         let mut h = Sha256::new();
