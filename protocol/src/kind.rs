@@ -137,7 +137,7 @@ kinds! {
     /// A lease could not be completed.
     LeaseFailed = 0x0108, Control;
     /// An evaluation job, trainer → worker.
-    EvalJob = 0x0201, Control;
+    EvalJob = 0x0201, Document;
     /// Per-episode evaluation metrics, worker → trainer.
     EvalResult = 0x0202, Control;
     /// A signed checkpoint manifest.

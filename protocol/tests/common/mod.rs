@@ -122,43 +122,55 @@ fn data_messages() -> impl Strategy<Value = AnyMessage> {
 }
 
 fn eval_messages() -> impl Strategy<Value = AnyMessage> {
-    let spec = (text(), text(), any::<u64>()).prop_map(|(scene, task, seed)| EvalEpisodeSpec { scene, task, seed });
+    let spec = (any::<u32>(), text(), any::<u64>(), text(), any::<u64>())
+        .prop_map(|(index, scene, world_seed, task, seed)| EvalEpisodeSpec { index, scene, world_seed, task, seed });
     prop_oneof![
-        (any::<u64>(), ckpt(), prior(), 1u32..64, any::<u32>(), any::<u32>(), vec(spec, 1..4), any::<u64>()).prop_map(
-            |(job, checkpoint, prior, k, sampler_steps, max_steps, episodes, deadline_ms)| {
+        (
+            (any::<u64>(), any::<u64>(), ckpt(), prior(), 0u32..64, 1u32..64),
+            (any::<u32>(), text(), vec(spec, 1..4), any::<u64>()),
+        )
+            .prop_map(|((eval, job, checkpoint, prior, k, num_samples), (max_steps, sim_config, episodes, deadline_ms))| {
                 AnyMessage::EvalJob(EvalJob {
+                    eval,
                     job,
                     checkpoint,
                     prior,
                     k,
-                    sampler_steps,
+                    num_samples,
                     max_steps,
+                    sim_config,
                     episodes,
                     deadline_ms,
                 })
-            }
-        ),
+            }),
         (
-            (any::<u64>(), any::<u32>(), id(), ckpt(), text(), text(), any::<u64>(), prior()),
-            (any::<u32>(), any::<bool>(), any::<u32>(), f32s(), f32s(), any::<u32>(), proptest::option::of(text())),
+            (any::<u64>(), any::<u64>(), any::<u32>(), id(), ckpt(), text(), any::<u64>(), text()),
+            (any::<u64>(), prior(), any::<u32>(), any::<bool>(), text(), any::<u32>(), f32s(), f32s()),
+            (f32s(), any::<u32>(), f32s(), vec([f32s(), f32s()], 0..8), proptest::option::of(text())),
         )
-            .prop_map(|((job, episode, worker, checkpoint, scene, task, seed, prior), r)| {
+            .prop_map(|((eval, job, episode, worker, checkpoint, scene, world_seed, task), a, b)| {
                 AnyMessage::EvalResult(EvalResult {
+                    eval,
                     job,
                     episode,
                     worker,
                     checkpoint,
                     scene,
+                    world_seed,
                     task,
-                    seed,
-                    prior,
-                    k: r.0,
-                    success: r.1,
-                    collisions: r.2,
-                    path_length_m: r.3,
-                    time_s: r.4,
-                    steps: r.5,
-                    error: r.6,
+                    seed: a.0,
+                    prior: a.1,
+                    k: a.2,
+                    success: a.3,
+                    termination: a.4,
+                    collisions: a.5,
+                    path_length_m: a.6,
+                    final_goal_distance_m: a.7,
+                    time_s: b.0,
+                    steps: b.1,
+                    inference_ms: b.2,
+                    trace: b.3,
+                    error: b.4,
                 })
             }),
     ]
