@@ -5,6 +5,14 @@
 //! wrongly shaped) is refused with the lists. Records trained on an autodiff device load into a
 //! plain inference device unchanged. Writes are atomic (temp file, fsync, rename, fsync dir) so a
 //! crash never leaves a half-written checkpoint under the final name.
+//!
+//! For distribution a policy is also one byte string, the *policy blob* ([`encode_policy_blob`],
+//! [`decode_policy_blob`]): the same three files as named sections in a small container, so a
+//! checkpoint travels and is content-addressed (sha256) as a single object and loads without
+//! touching the disk. The container is `b"NFPOLICY"`, a u32 version, a u32 section count, then per
+//! section a u16 name length, the UTF-8 name and a u64 length (all little-endian), then the
+//! section bytes in order. Decoding checks every length against the bytes actually present
+//! before allocating.
 
 use std::fs;
 use std::io::Write;
@@ -131,6 +139,121 @@ pub fn load_policy(dir: &Path, device: &Device) -> Result<(PolicySidecar, Policy
     Ok((sidecar, policy))
 }
 
+/// First bytes of a policy blob.
+pub const BLOB_MAGIC: &[u8; 8] = b"NFPOLICY";
+/// Container version of [`encode_policy_blob`].
+pub const BLOB_VERSION: u32 = 1;
+/// Most sections a blob may declare (it has at most three; the bound caps a hostile header).
+const MAX_BLOB_SECTIONS: u32 = 16;
+/// Longest section name.
+const MAX_SECTION_NAME: usize = 64;
+
+/// Serialises a policy (sidecar + network + optional CVAE) into one byte string. The bytes are not
+/// canonical (burn-store's safetensors header order may vary between calls), so a checkpoint is
+/// identified by the hash of the blob as written, never by re-encoding the weights.
+pub fn encode_policy_blob(sidecar: &PolicySidecar, model: &NaviBridge, cvae: Option<&Cvae>) -> Result<Vec<u8>> {
+    if sidecar.has_cvae != cvae.is_some() {
+        return Err(PolicyError::Store(format!(
+            "sidecar says has_cvae = {} but a CVAE was {}given",
+            sidecar.has_cvae,
+            if cvae.is_some() { "" } else { "not " }
+        )));
+    }
+    let json = serde_json::to_vec_pretty(sidecar).map_err(|e| PolicyError::Store(e.to_string()))?;
+    let mut sections: Vec<(&str, Vec<u8>)> = vec![(SIDECAR_FILE, json), (MODEL_FILE, module_to_bytes(model)?)];
+    if let Some(c) = cvae {
+        sections.push((CVAE_FILE, module_to_bytes(c)?));
+    }
+    let mut out = Vec::with_capacity(sections.iter().map(|(n, b)| n.len() + b.len() + 10).sum::<usize>() + 16);
+    out.extend_from_slice(BLOB_MAGIC);
+    out.extend_from_slice(&BLOB_VERSION.to_le_bytes());
+    out.extend_from_slice(&(sections.len() as u32).to_le_bytes());
+    for (name, bytes) in &sections {
+        out.extend_from_slice(&(name.len() as u16).to_le_bytes());
+        out.extend_from_slice(name.as_bytes());
+        out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
+    }
+    for (_, bytes) in &sections {
+        out.extend_from_slice(bytes);
+    }
+    Ok(out)
+}
+
+/// Splits a policy blob into its named sections, checking every declared length first.
+pub fn blob_sections(blob: &[u8]) -> Result<Vec<(String, &[u8])>> {
+    let bad = |reason: String| PolicyError::Store(format!("policy blob: {reason}"));
+    let mut at = 0usize;
+    let mut take = |n: usize| -> Result<&[u8]> {
+        let end = at.checked_add(n).filter(|e| *e <= blob.len()).ok_or_else(|| bad("truncated header".into()))?;
+        let s = &blob[at..end];
+        at = end;
+        Ok(s)
+    };
+    if take(8)? != BLOB_MAGIC {
+        return Err(bad("not a navifleet policy blob (bad magic)".into()));
+    }
+    let u32_of = |b: &[u8]| u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+    let version = u32_of(take(4)?);
+    if version != BLOB_VERSION {
+        return Err(bad(format!("container version {version} is not supported (expects {BLOB_VERSION})")));
+    }
+    let count = u32_of(take(4)?);
+    if count > MAX_BLOB_SECTIONS {
+        return Err(bad(format!("declares {count} sections, at most {MAX_BLOB_SECTIONS} allowed")));
+    }
+    let mut heads = Vec::with_capacity(count as usize);
+    for _ in 0..count {
+        let b = take(2)?;
+        let name_len = usize::from(u16::from_le_bytes([b[0], b[1]]));
+        if name_len > MAX_SECTION_NAME {
+            return Err(bad(format!("section name of {name_len} bytes")));
+        }
+        let name = std::str::from_utf8(take(name_len)?).map_err(|_| bad("section name is not UTF-8".into()))?;
+        let mut l = [0u8; 8];
+        l.copy_from_slice(take(8)?);
+        heads.push((name.to_owned(), u64::from_le_bytes(l)));
+    }
+    let mut out = Vec::with_capacity(heads.len());
+    for (name, len) in heads {
+        let len = usize::try_from(len).map_err(|_| bad(format!("section {name} is too large")))?;
+        let body = take(len).map_err(|_| bad(format!("section {name} declares {len} bytes past the end")))?;
+        out.push((name, body));
+    }
+    if at != blob.len() {
+        return Err(bad(format!("{} trailing bytes", blob.len() - at)));
+    }
+    Ok(out)
+}
+
+/// Loads a policy blob onto `device` (plain or autodiff), strictly, like [`load_policy`].
+pub fn decode_policy_blob(blob: &[u8], device: &Device) -> Result<(PolicySidecar, Policy)> {
+    let sections = blob_sections(blob)?;
+    let find = |name: &str| {
+        let mut hits = sections.iter().filter(|(n, _)| n == name);
+        match (hits.next(), hits.next()) {
+            (Some((_, b)), None) => Ok(Some(*b)),
+            (None, _) => Ok(None),
+            (Some(_), Some(_)) => Err(PolicyError::Store(format!("policy blob: section {name} appears twice"))),
+        }
+    };
+    if let Some((n, _)) = sections.iter().find(|(n, _)| ![SIDECAR_FILE, MODEL_FILE, CVAE_FILE].contains(&n.as_str())) {
+        return Err(PolicyError::Store(format!("policy blob: unknown section {n}")));
+    }
+    let missing = |name: &str| PolicyError::Store(format!("policy blob: section {name} is missing"));
+    let sidecar_bytes = find(SIDECAR_FILE)?.ok_or_else(|| missing(SIDECAR_FILE))?;
+    let sidecar = PolicySidecar::from_json(sidecar_bytes, Path::new(SIDECAR_FILE))?;
+    let model_bytes = find(MODEL_FILE)?.ok_or_else(|| missing(MODEL_FILE))?;
+    let model = module_from_bytes(sidecar.config.init_model(device)?, model_bytes.to_vec())?;
+    let cvae = match (sidecar.has_cvae, find(CVAE_FILE)?) {
+        (true, Some(b)) => Some(module_from_bytes(sidecar.config.init_cvae(device)?, b.to_vec())?),
+        (false, None) => None,
+        (true, None) => return Err(missing(CVAE_FILE)),
+        (false, Some(_)) => return Err(PolicyError::Store("policy blob: CVAE section but has_cvae = false".into())),
+    };
+    let policy = Policy::new(sidecar.config.clone(), model.no_grad(), cvae)?;
+    Ok((sidecar, policy))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -177,6 +300,40 @@ mod tests {
         let e = load_policy(&dir, &Device::flex()).unwrap_err().to_string();
         assert!(e.contains("noise_pred_net"), "{e}");
         let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn blob_round_trips_and_refuses_damage() {
+        let cfg = PolicyConfig::small();
+        let model = cfg.init_model(&Device::flex()).unwrap();
+        let side = PolicySidecar {
+            format_version: FORMAT_VERSION,
+            config: cfg.clone(),
+            prior: PriorKind::Gaussian,
+            has_cvae: false,
+        };
+        let blob = encode_policy_blob(&side, &model, None).unwrap();
+        let (back, policy) = decode_policy_blob(&blob, &Device::flex()).unwrap();
+        assert_eq!(back, side);
+        let c = Tensor::<2>::ones([1, cfg.encoder.encoding_size], &Device::flex());
+        let d: f32 = (model.distance(c.clone()) - policy.model().distance(c)).abs().max().into_scalar();
+        assert_eq!(d, 0.0);
+        // Every truncation, and a wrong magic, is a typed error.
+        for cut in [0, 7, 12, 20, blob.len() / 2, blob.len() - 1] {
+            assert!(decode_policy_blob(&blob[..cut], &Device::flex()).is_err(), "cut at {cut}");
+        }
+        let mut bad = blob.clone();
+        bad[0] = b'X';
+        assert!(decode_policy_blob(&bad, &Device::flex()).unwrap_err().to_string().contains("magic"));
+        let mut long = blob.clone();
+        long.push(0);
+        assert!(decode_policy_blob(&long, &Device::flex()).unwrap_err().to_string().contains("trailing"));
+        // A section count that would make the header huge is refused before any allocation.
+        let mut hostile = blob[..12].to_vec();
+        hostile.extend_from_slice(&u32::MAX.to_le_bytes());
+        assert!(blob_sections(&hostile).unwrap_err().to_string().contains("sections"));
+        let wrong = PolicySidecar { has_cvae: true, ..side };
+        assert!(encode_policy_blob(&wrong, &model, None).is_err());
     }
 
     #[test]
