@@ -14,6 +14,7 @@
 //! | [`network`] | [`NetworkConfig`] → `zenoh::Config` ([`zenoh_config`]), [`open_session`], defaults |
 //! | [`args`] | [`NetworkArgs`]: the clap flags every binary flattens |
 //! | [`traffic`] | [`TrafficClass`] → Zenoh priority / congestion control |
+//! | [`transfer`] | checkpoint transfer: [`TrainerKey`]/[`TrustedKeys`] signing, [`CheckpointStore`], [`CheckpointServer`], [`CheckpointFetcher`] |
 //! | [`error`] | [`Error`], [`Result`] |
 //! | `testkit` | (feature `testkit`) loopback sessions, `ztimeout!` |
 //!
@@ -51,6 +52,7 @@ pub mod network;
 #[cfg(feature = "testkit")]
 pub mod testkit;
 pub mod traffic;
+pub mod transfer;
 
 pub use args::NetworkArgs;
 pub use envelope::{HEADER_LEN, Header, MAGIC, PROTOCOL_VERSION, decode, encode, peek_header, peek_kind};
@@ -61,3 +63,7 @@ pub use kind::{AnyMessage, Kind, Message, SizeClass, Validate, decode_any};
 pub use messages::*;
 pub use network::{Mode, NetworkConfig, Role, open_session, zenoh_config};
 pub use traffic::{TrafficClass, TrafficSettings};
+pub use transfer::{
+    CheckpointFetcher, CheckpointServer, CheckpointStore, FetchConfig, FetchOutcome, FetchProgress, LatestWatcher,
+    ManifestDraft, PublicKey, ServerStats, TrainerKey, TransferError, TrustedKeys, watch_latest,
+};
