@@ -1,10 +1,13 @@
-//! navifleet-trainer: the trainer's library.
+//! navifleet-trainer: the library behind the `navifleet-trainer` binary.
 //!
-//! Today it holds the data side of training: [`loader`], which feeds the training loop from
-//! data workers over Zenoh ([`loader::DistributedLoader`]) or from local files
-//! ([`loader::LocalLoader`]) with the same order, the same batches and exactly-once delivery
-//! per epoch. The training loop, checkpoints and evaluation scheduling join it as modules of
-//! their own.
+//! | module | what |
+//! |---|---|
+//! | [`config`] | `trainer.toml`: [`config::TrainerConfig`] |
+//! | [`loader`] | the data side: workers over Zenoh ([`loader::DistributedLoader`]) or local files ([`loader::LocalLoader`]), same order, same batches, exactly once per epoch |
+//! | [`report`] | what people look at: metrics log (JSONL + CSV), loss/lr charts, evaluation tables (Markdown + CSV), trajectory pictures |
+//! | [`train`] | the training loop, lr schedule, EMA, resumable state |
 #![deny(missing_docs)]
 
 pub mod loader;
+pub mod config;
+pub mod train;
