@@ -15,6 +15,7 @@
 //! - [`processor`]: uint8 images → normalised tensors; host batches → device batches.
 //! - [`losses`]: the training objective of every method and prior, and the CVAE pre-training loss.
 //! - [`inference`]: `Policy`: encode once, generate N action chunks, predict goal distances.
+//! - [`navigate`]: the deployment loop — topological-map localisation, sub-goals, PD controller.
 //! - [`checkpoint`]: strict safetensors + JSON sidecar I/O, atomic writes.
 //!
 //! The crate never picks a device: callers pass a `burn::tensor::Device` (see [`device`]).
@@ -33,6 +34,7 @@ pub mod heads;
 pub mod inference;
 pub mod losses;
 pub mod model;
+pub mod navigate;
 pub mod prior;
 pub mod processor;
 pub mod unet;

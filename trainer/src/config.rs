@@ -244,14 +244,18 @@ impl Default for CheckpointConfig {
 pub struct EvalConfig {
     /// Evaluate every N epochs during `train` (0: never).
     pub every_epochs: u64,
+    /// Evaluate the final checkpoint when `train` ends (and wait for it).
+    pub at_end: bool,
     /// Scene families (`indoor`, `outdoor`).
     pub scenes: Vec<String>,
     /// World seeds per scene.
     pub world_seeds: Vec<u64>,
     /// Task kinds (`basic`, `adaptation`).
     pub tasks: Vec<String>,
-    /// Episodes (task seeds `0..episodes`) per (scene, world, task).
+    /// Episodes (task seeds `first_seed..first_seed + episodes`) per (scene, world, task).
     pub episodes: u64,
+    /// First task seed (pick seeds no training episode used to evaluate on unseen routes).
+    pub first_seed: u64,
     /// Sampler steps k to evaluate.
     pub k: Vec<u32>,
     /// Also run the prior alone (k = 0, the paper's "source" row).
@@ -274,10 +278,12 @@ impl Default for EvalConfig {
     fn default() -> Self {
         Self {
             every_epochs: 0,
+            at_end: false,
             scenes: vec!["indoor".into()],
             world_seeds: vec![1],
             tasks: vec!["basic".into()],
             episodes: 10,
+            first_seed: 0,
             k: vec![10],
             source: false,
             num_samples: 8,
@@ -364,7 +370,7 @@ impl TrainerConfig {
         self.data.sample.validate()?;
         if self.data.sample.context_size != policy.context_size
             || self.data.sample.len_traj_pred != policy.len_traj_pred
-            || [self.data.sample.image_size.height as usize, self.data.sample.image_size.width as usize]
+            || [self.data.sample.image_size.width as usize, self.data.sample.image_size.height as usize]
                 != policy.image_size
         {
             bail!(

@@ -6,8 +6,15 @@
 //! | [`loader`] | the data side: workers over Zenoh ([`loader::DistributedLoader`]) or local files ([`loader::LocalLoader`]), same order, same batches, exactly once per epoch |
 //! | [`report`] | what people look at: metrics log (JSONL + CSV), loss/lr charts, evaluation tables (Markdown + CSV), trajectory pictures |
 //! | [`train`] | the training loop, lr schedule, EMA, resumable state |
+//! | [`publish`] | signed checkpoints into the store, announced on `ckpt/latest`, pruned |
+//! | [`offline`] | action MSE against expert actions on held-out episodes (Table 2) |
+//! | [`eval`] | evaluation plans and the scheduler that runs them on workers |
 #![deny(missing_docs)]
 
-pub mod loader;
 pub mod config;
+pub mod eval;
+pub mod loader;
+pub mod offline;
+pub mod publish;
 pub mod train;
+pub mod report;

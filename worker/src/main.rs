@@ -2,8 +2,9 @@
 //!
 //! It holds the data commands — synthesise expert demonstrations in the simulator, import GNM
 //! folders and ROS 2 bags, inspect and recover episode files, draw task pictures — and the
-//! network side: `serve` streams the episode files to the trainer as shards. Evaluation
-//! rollouts join later as one more subcommand and one more module.
+//! network side: `serve` streams the episode files to the trainer as shards. `eval-local` runs
+//! closed-loop evaluation episodes of a checkpoint; the distributed evaluation reuses its
+//! episode runner.
 //!
 //! # Layout
 //!
@@ -16,6 +17,7 @@
 //! | [`recover`] | turns a cut-off `.partial` recording into a valid episode |
 //! | [`picture`] | the top-view + frame-strip picture and the topological map of one task |
 //! | [`serve`] | shards to the trainer over Zenoh: announcements, leases, credits, sample batches |
+//! | [`eval`] | evaluation episodes: a checkpoint on the topological-map loop in the simulator |
 //! | [`simargs`] | flags shared by the sim commands: `--sim-config`, scene, task, image size |
 //! | [`pool`], [`progress`], [`logging`] | the thread pool, progress bars, tracing setup |
 //!
@@ -23,6 +25,7 @@
 //! `run(&args) -> Result<Report>`; the report's `Display` is what the command prints on stdout.
 //! Logs and progress go to stderr, so stdout stays clean for `--json`.
 
+mod eval;
 mod import;
 mod inspect;
 mod logging;
@@ -66,6 +69,8 @@ enum Command {
     Picture(picture::PictureArgs),
     /// Serve the episodes under data directories as shards to the trainer, until SIGINT/SIGTERM.
     Serve(serve::ServeArgs),
+    /// Evaluate a policy folder on simulator episodes (one per seed), locally.
+    EvalLocal(eval::EvalLocalArgs),
 }
 
 /// Runs the chosen command and returns what it prints on stdout.
@@ -77,6 +82,7 @@ fn dispatch(command: &Command) -> anyhow::Result<String> {
         Command::Recover(args) => recover::run(args)?.to_string(),
         Command::Picture(args) => picture::run(args)?.to_string(),
         Command::Serve(args) => serve::run(args)?.to_string(),
+        Command::EvalLocal(args) => eval::run(args)?.to_string(),
     })
 }
 

@@ -36,6 +36,7 @@ pub const FAMILIES: &[Family] = &[
     train::BATCH,
     train::CREDIT,
     train::PROGRESS,
+    train::EVAL_WORKER,
     train::EVAL_JOBS,
     train::EVAL_RESULTS,
     distribution::CKPT_LATEST,

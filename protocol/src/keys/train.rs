@@ -23,6 +23,9 @@ pub const BATCH: Family = Family { template: "train/batch/{worker}/{lease}", usa
 pub const CREDIT: Family = Family { template: "train/credit/{worker}", usage: "pub/sub: trainer → worker" };
 /// `WorkerProgress`, `LeaseDone`, `LeaseFailed`, worker → trainer.
 pub const PROGRESS: Family = Family { template: "train/progress/{worker}", usage: "pub/sub: worker → trainer" };
+/// Liveliness token of a worker that can run evaluation rollouts (it holds a trusted key and a
+/// simulator); the trainer's eval scheduler spreads jobs over these.
+pub const EVAL_WORKER: Family = Family { template: "eval/workers/{worker}", usage: "liveliness: eval-capable worker" };
 /// `EvalJob`s, trainer → worker.
 pub const EVAL_JOBS: Family = Family { template: "eval/jobs/{worker}", usage: "pub/sub: trainer → worker" };
 /// `EvalResult`s, worker → trainer (per worker, so the sender is known and ACL-checkable).
@@ -114,6 +117,20 @@ impl Keys {
         self.wildcard(&PROGRESS)
     }
 
+    /// `nf/<d>/eval/workers/<worker>`: the worker's eval-capability token.
+    pub fn eval_worker(&self, worker: &WorkerId) -> String {
+        self.fill(&EVAL_WORKER, &[worker.as_str()])
+    }
+    /// Parses [`Keys::eval_worker`].
+    pub fn parse_eval_worker(&self, key: &str) -> Result<WorkerId> {
+        let [w] = self.split(&EVAL_WORKER, key)?;
+        WorkerId::new(w)
+    }
+    /// `nf/<d>/eval/workers/*`: every eval-capable worker.
+    pub fn eval_workers(&self) -> String {
+        self.wildcard(&EVAL_WORKER)
+    }
+
     /// `nf/<d>/eval/jobs/<worker>`: evaluation jobs for the worker.
     pub fn eval_jobs(&self, worker: &WorkerId) -> String {
         self.fill(&EVAL_JOBS, &[worker.as_str()])
@@ -181,6 +198,9 @@ mod tests {
     fn eval_round_trips() {
         let k = keys();
         assert_eq!(k.parse_eval_jobs(&k.eval_jobs(&w())).unwrap(), w());
+        assert_eq!(k.parse_eval_worker(&k.eval_worker(&w())).unwrap(), w());
+        assert_eq!(k.eval_workers(), "nf/lab-1/eval/workers/*");
+        assert!(k.parse_eval_worker(&k.eval_jobs(&w())).is_err());
         assert_eq!(k.parse_eval_results(&k.eval_results(&w())).unwrap(), w());
         assert_eq!(k.all_eval_results(), "nf/lab-1/eval/results/*");
     }

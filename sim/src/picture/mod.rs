@@ -160,6 +160,7 @@ pub fn task_picture(task: &Task, trajectory: Option<&Trajectory>, cfg: &PictureC
         nodes: &nodes,
         labelled_nodes: &labelled,
         trajectory: traj_pts.as_deref(),
+        trajectory_color: DRIVEN,
         collisions: &collisions,
         start: Some(spec.start.point()),
         goal: Some((spec.goal, spec.goal_radius_m)),
@@ -188,6 +189,65 @@ pub fn task_picture(task: &Task, trajectory: Option<&Trajectory>, cfg: &PictureC
         }
     }
     Ok(canvas)
+}
+
+/// The top view of `task`'s episode world alone: floor, walls, obstacles, the route, the
+/// topological-map nodes, start, goal, a scale bar and optionally a driven `trace` (world metres)
+/// drawn in `trace_color` — without the title, legend and frame strip of [`task_picture`].
+///
+/// It exists for reports that tile several evaluated episodes side by side: evaluation results
+/// carry only a subsampled (x, y) trace, not a [`Trajectory`], and colour it by outcome.
+/// `around_route_m`: `None` shows the whole world; `Some(m)` crops to the bounding box of the
+/// route, start, goal and trace grown by `m` metres (within the world), so short routes stay
+/// legible. The longest side is about `max_px` pixels (at most 16 px per metre) plus a 4 px border.
+pub fn task_map(
+    task: &Task,
+    trace: Option<&[Point]>,
+    trace_color: [u8; 3],
+    max_px: u32,
+    around_route_m: Option<f64>,
+) -> Canvas {
+    let world = &task.world;
+    let spec = &task.spec;
+    let (mut min, mut max) = (world.bounds_min, world.bounds_max);
+    if let Some(m) = around_route_m.filter(|m| m.is_finite() && *m >= 0.0) {
+        let mut lo = spec.start.point();
+        let mut hi = lo;
+        let points = task.route.points.iter().chain(trace.unwrap_or(&[])).chain(std::iter::once(&spec.goal));
+        for p in points.filter(|p| p[0].is_finite() && p[1].is_finite()) {
+            lo = [lo[0].min(p[0]), lo[1].min(p[1])];
+            hi = [hi[0].max(p[0]), hi[1].max(p[1])];
+        }
+        min = [(lo[0] - m).max(min[0]), (lo[1] - m).max(min[1])];
+        max = [(hi[0] + m).min(max[0]), (hi[1] + m).min(max[1])];
+    }
+    let (ew, eh) = ((max[0] - min[0]).max(1e-3), (max[1] - min[1]).max(1e-3));
+    let scale = (f64::from(max_px.max(16)) / ew.max(eh)).min(16.0);
+    let pad = 4;
+    let view = View { origin: [pad as f64, pad as f64], min, max, scale };
+    let (mw, mh) = view.size_px();
+    let mut canvas = Canvas::new(mw + 2 * pad, mh + 2 * pad, BG);
+    let nodes: Vec<Point> = task.topomap.nodes.iter().map(|n| n.pose.point()).collect();
+    let overlay = Overlay {
+        route: Some(&task.route.points),
+        nodes: &nodes,
+        labelled_nodes: &[],
+        trajectory: trace,
+        trajectory_color: trace_color,
+        collisions: &[],
+        start: Some(spec.start.point()),
+        goal: Some((spec.goal, spec.goal_radius_m)),
+    };
+    topview::draw(&mut canvas, world, &task.scene, &view, &overlay);
+    let bar = if ew.max(eh) > 120.0 {
+        20.0
+    } else if ew.max(eh) > 25.0 {
+        10.0
+    } else {
+        2.0
+    };
+    topview::scale_bar(&mut canvas, view.origin[0] + 14.0, view.origin[1] + mh as f64 - 14.0, &view, bar);
+    canvas
 }
 
 /// Episode duration from the step timestamps (each step lasts one control period).

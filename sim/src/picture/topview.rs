@@ -38,6 +38,8 @@ pub(crate) struct Overlay<'a> {
     pub nodes: &'a [Point],
     pub labelled_nodes: &'a [(usize, Point)],
     pub trajectory: Option<&'a [Point]>,
+    /// Colour of `trajectory` (`DRIVEN` in the task picture; reports colour by outcome).
+    pub trajectory_color: [u8; 3],
     pub collisions: &'a [Point],
     pub start: Option<Point>,
     pub goal: Option<(Point, f64)>,
@@ -159,7 +161,7 @@ pub(crate) fn draw(canvas: &mut Canvas, world: &World, scene: &Scene, view: &Vie
         canvas.ring(view.px(n), line_px * 0.8, 1.0, ROUTE, 1.0);
     }
     if let Some(t) = ov.trajectory {
-        polyline(canvas, view, t, line_px * 0.7, DRIVEN, 0.95);
+        polyline(canvas, view, t, line_px * 0.7, ov.trajectory_color, 0.95);
     }
     for &c in ov.collisions {
         let p = view.px(c);

@@ -49,6 +49,8 @@ pub struct StepMetrics {
     pub stage: Stage,
     /// Optimiser steps taken in the stage, this one included.
     pub step: u64,
+    /// Optimiser steps taken in the run, all stages, this one included.
+    pub global_step: u64,
     /// Stage epoch.
     pub epoch: u64,
     /// Learning rate used.
@@ -177,6 +179,7 @@ impl Trainer {
             format: STATE_FORMAT,
             stage,
             step: 0,
+            global_step: 0,
             loader: LoaderState::fresh(cfg.loader.seed, 0),
             steps_per_epoch: 0,
             ema_updates: 0,
@@ -436,12 +439,14 @@ impl Trainer {
             }
         };
         self.progress.step += 1;
+        self.progress.global_step += 1;
         self.progress.samples += batch.len() as u64;
         let stats = source.stats();
         let elapsed = stats.elapsed.as_secs_f64();
         Ok(StepMetrics {
             stage,
             step: self.progress.step,
+            global_step: self.progress.global_step,
             epoch: self.progress.loader.epoch,
             lr,
             loss,

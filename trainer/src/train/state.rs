@@ -55,6 +55,8 @@ pub struct TrainProgress {
     pub stage: Stage,
     /// Optimiser steps taken in this stage.
     pub step: u64,
+    /// Optimiser steps taken in the run, all stages (monotonic: metrics are keyed by it).
+    pub global_step: u64,
     /// Where the stage's loader stands (its epoch is the stage's epoch).
     pub loader: LoaderState,
     /// Optimiser steps per epoch, fixed at the stage's first epoch (the lr schedule needs it).
@@ -205,6 +207,7 @@ mod tests {
             format: STATE_FORMAT,
             stage: Stage::Policy,
             step,
+            global_step: step,
             loader: LoaderState::fresh(0, 0),
             steps_per_epoch: 10,
             ema_updates: step,

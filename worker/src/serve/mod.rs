@@ -11,6 +11,8 @@
 //! | [`leases`] | the lease table: grants, credits, revokes, the bounded queue (no I/O) |
 //! | [`builder`] | the threads that build samples (JPEG decoding happens there, off the runtime) |
 //! | [`net`] | the Zenoh side: token, announcements, subscribers, sender, heartbeat |
+//!
+//! With `--trusted-key`, the same process also runs evaluation jobs ([`crate::eval::net`]).
 
 mod builder;
 mod config;
@@ -64,6 +66,14 @@ pub struct ServeArgs {
     /// that may die without a chance to stop their children).
     #[arg(long, env = "NAVIFLEET_SERVE_EXIT_WITH_PARENT")]
     pub exit_with_parent: bool,
+    /// Public key file of a trainer whose checkpoints this worker evaluates (repeatable). With
+    /// at least one, the worker also runs evaluation jobs (`eval/workers/<id>`).
+    #[arg(long = "trusted-key", value_name = "FILE", env = "NAVIFLEET_TRUSTED_KEYS", value_delimiter = ',')]
+    pub trusted_keys: Vec<PathBuf>,
+    /// Where evaluated checkpoints are cached (and served to peers from). Default
+    /// `navifleet-checkpoints` in the working directory.
+    #[arg(long, value_name = "DIR", env = "NAVIFLEET_CHECKPOINT_CACHE", default_value = "navifleet-checkpoints")]
+    pub checkpoint_cache: PathBuf,
     /// Network settings.
     #[command(flatten)]
     pub net: NetworkArgs,
@@ -104,6 +114,13 @@ impl fmt::Display for ServeReport {
 /// Runs `serve` until SIGINT or SIGTERM.
 pub fn run(args: &ServeArgs) -> Result<ServeReport> {
     let config = ServeConfig::resolve(args)?;
+    let eval = if args.trusted_keys.is_empty() {
+        None
+    } else {
+        let trusted = navifleet_protocol::transfer::TrustedKeys::load(&args.trusted_keys, &[] as &[&str])
+            .context("loading --trusted-key")?;
+        Some(crate::eval::net::EvalService { trusted, cache: args.checkpoint_cache.clone() })
+    };
     // Zenoh runs its own runtimes; this one only drives the worker's few tasks.
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -111,10 +128,10 @@ pub fn run(args: &ServeArgs) -> Result<ServeReport> {
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    runtime.block_on(serve(config))
+    runtime.block_on(serve(config, eval))
 }
 
-async fn serve(config: ServeConfig) -> Result<ServeReport> {
+async fn serve(config: ServeConfig, eval: Option<crate::eval::net::EvalService>) -> Result<ServeReport> {
     // Registered before the (possibly long) scan, so a stop request during it is not lost.
     let shutdown = shutdown_signal(config.exit_with_parent)?;
     let dataset = DatasetConfig {
@@ -135,7 +152,18 @@ async fn serve(config: ServeConfig) -> Result<ServeReport> {
     );
     let shards = catalogue.shards.len();
     let session = navifleet_protocol::open_session(&config.network).await.context("opening the Zenoh session")?;
+    let evaluator = eval.map(|svc| {
+        let (session, keys, id) = (session.clone(), config.keys.clone(), config.id.clone());
+        tokio::spawn(async move {
+            if let Err(e) = crate::eval::net::run(session, keys, id, svc).await {
+                tracing::error!("evaluation service stopped: {e:#}");
+            }
+        })
+    });
     let served = net::serve(&config, catalogue, session, shutdown).await?;
+    if let Some(task) = evaluator {
+        task.abort();
+    }
     Ok(ServeReport { id: config.id.to_string(), shards, served })
 }
 
