@@ -33,6 +33,7 @@ pub fn binary(name: &str) -> PathBuf {
         };
         let status = Command::new(cargo)
             .args(["build", "--quiet", "--profile", &profile, "-p", "navifleet-worker", "--bin", "navifleet-worker"])
+            .args(["-p", "navifleet-trainer", "--bin", "navifleet-trainer"])
             .current_dir(env!("CARGO_MANIFEST_DIR"))
             .status()
             .expect("run cargo build");
@@ -137,6 +138,24 @@ impl Drop for Proc {
 
 /// `navifleet-worker serve` for `deployment`, serving `data`, joining the hub at `endpoint`.
 pub fn spawn_worker(id: &str, deployment: &str, endpoint: &str, data: &[PathBuf], log_dir: &Path) -> Proc {
+    spawn_worker_with(id, deployment, endpoint, data, &[], log_dir)
+}
+
+/// A loopback endpoint on a port that was free a moment ago, for a child process to listen on.
+pub fn free_endpoint() -> String {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
+    format!("tcp/127.0.0.1:{}", listener.local_addr().expect("local addr").port())
+}
+
+/// [`spawn_worker`] with extra `serve` flags (e.g. `--trusted-key` for evaluation).
+pub fn spawn_worker_with(
+    id: &str,
+    deployment: &str,
+    endpoint: &str,
+    data: &[PathBuf],
+    extra: &[String],
+    log_dir: &Path,
+) -> Proc {
     let mut args: Vec<String> =
         vec!["serve".into(), "--id".into(), id.into(), "--deployment".into(), deployment.into()];
     args.extend(["--connect".into(), endpoint.into(), "--listen".into(), "tcp/127.0.0.1:0".into()]);
@@ -144,6 +163,7 @@ pub fn spawn_worker(id: &str, deployment: &str, endpoint: &str, data: &[PathBuf]
     for d in data {
         args.extend(["--data".into(), d.display().to_string()]);
     }
+    args.extend(extra.iter().cloned());
     Proc::spawn(id, &binary("navifleet-worker"), &args, log_dir)
 }
 

@@ -330,7 +330,14 @@ impl TrainerConfig {
     pub fn sim_config_text(&self) -> Result<String> {
         match &self.eval.sim_config {
             Some(p) => std::fs::read_to_string(p).with_context(|| format!("reading sim config {}", p.display())),
-            None => toml::to_string(&navifleet_sim::SimConfig::default()).context("serialising the default sim config"),
+            None => {
+                // The simulator's defaults with the camera `navifleet-worker synth` records with
+                // (160x120), so evaluation frames look like the training data's.
+                let mut sim = navifleet_sim::SimConfig::default();
+                sim.camera.width = 160;
+                sim.camera.height = 120;
+                toml::to_string(&sim).context("serialising the default sim config")
+            }
         }
     }
 
@@ -416,6 +423,15 @@ mod tests {
         let text = toml::to_string(&cfg).unwrap();
         let back: TrainerConfig = toml::from_str(&text).unwrap();
         assert_eq!(back, cfg);
+    }
+
+    /// `trainer/config/trainer.toml` is the documented default configuration: it must parse and
+    /// equal the built-in defaults, so the two never drift apart.
+    #[test]
+    fn the_shipped_trainer_toml_is_the_defaults() {
+        let text = include_str!("../config/trainer.toml");
+        let cfg: TrainerConfig = toml::from_str(text).unwrap();
+        assert_eq!(cfg, TrainerConfig::default());
     }
 
     #[test]

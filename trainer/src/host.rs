@@ -208,10 +208,12 @@ impl Hooks for RunHost {
         write_loss_charts(&self.metrics.records()?, &self.run_dir)?;
         tracing::info!(stage = stage.name(), epoch, step = progress.global_step, "epoch done");
         let every = self.cfg.eval.every_epochs;
-        if stage == Stage::Policy && every > 0 && (epoch + 1) % every == 0 {
-            if let Some(id) = &progress.last_checkpoint {
-                self.start_eval(CheckpointId::new(id.as_str())?)?;
-            }
+        if stage == Stage::Policy
+            && every > 0
+            && (epoch + 1).is_multiple_of(every)
+            && let Some(id) = &progress.last_checkpoint
+        {
+            self.start_eval(CheckpointId::new(id.as_str())?)?;
         }
         Ok(())
     }

@@ -16,5 +16,5 @@ pub mod eval;
 pub mod loader;
 pub mod offline;
 pub mod publish;
-pub mod train;
 pub mod report;
+pub mod train;

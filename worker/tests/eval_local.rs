@@ -27,7 +27,10 @@ fn setup(name: &str) -> (PathBuf, PathBuf, PathBuf) {
 
 fn eval(policy: &Path, sim: &Path, out: &Path, extra: &[&str]) -> Run {
     let mut args = vec!["eval-local", "--policy", s(policy), "--sim-config", s(sim), "--out", s(out)];
-    args.extend_from_slice(&["--scene", "indoor", "--world-seed", "1", "--task", "basic"]);
+    if !extra.contains(&"--scene") {
+        args.extend_from_slice(&["--scene", "indoor"]);
+    }
+    args.extend_from_slice(&["--world-seed", "1", "--task", "basic"]);
     args.extend_from_slice(&["--k", "2", "--num-samples", "2", "--max-steps", "5"]);
     args.extend_from_slice(extra);
     worker(&args)

@@ -129,20 +129,22 @@ fn eval_messages() -> impl Strategy<Value = AnyMessage> {
             (any::<u64>(), any::<u64>(), ckpt(), prior(), 0u32..64, 1u32..64),
             (any::<u32>(), text(), vec(spec, 1..4), any::<u64>()),
         )
-            .prop_map(|((eval, job, checkpoint, prior, k, num_samples), (max_steps, sim_config, episodes, deadline_ms))| {
-                AnyMessage::EvalJob(EvalJob {
-                    eval,
-                    job,
-                    checkpoint,
-                    prior,
-                    k,
-                    num_samples,
-                    max_steps,
-                    sim_config,
-                    episodes,
-                    deadline_ms,
-                })
-            }),
+            .prop_map(
+                |((eval, job, checkpoint, prior, k, num_samples), (max_steps, sim_config, episodes, deadline_ms))| {
+                    AnyMessage::EvalJob(EvalJob {
+                        eval,
+                        job,
+                        checkpoint,
+                        prior,
+                        k,
+                        num_samples,
+                        max_steps,
+                        sim_config,
+                        episodes,
+                        deadline_ms,
+                    })
+                }
+            ),
         (
             (any::<u64>(), any::<u64>(), any::<u32>(), id(), ckpt(), text(), any::<u64>(), text()),
             (any::<u64>(), prior(), any::<u32>(), any::<bool>(), text(), any::<u32>(), f32s(), f32s()),

@@ -116,6 +116,15 @@ pub fn run(args: &TrainArgs) -> Result<String> {
         None => Trainer::new(cfg.clone(), device)?,
     };
     let resume_step = snapshot.as_ref().map(|s| s.progress.global_step);
+    if let Some(s) = &snapshot {
+        tracing::info!(
+            stage = s.progress.stage.name(),
+            step = s.progress.global_step,
+            epoch = s.progress.loader.epoch,
+            cursor = s.progress.loader.cursor,
+            "resuming"
+        );
+    }
 
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let net = cfg.network.clone().unwrap_or_else(|| navifleet_protocol::NetworkConfig::for_role(Role::Hub));

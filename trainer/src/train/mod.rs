@@ -342,16 +342,16 @@ impl Trainer {
                 let metrics = self.step(&batch, source)?;
                 self.progress.loader = source.state();
                 let s = self.progress.step;
-                if s % self.cfg.train.log_every_steps == 0 {
+                if s.is_multiple_of(self.cfg.train.log_every_steps) {
                     hooks.on_step(&metrics)?;
                 }
                 last = Some(metrics);
                 let max_reached = self.stage_epochs().1.is_some_and(|m| s >= m);
-                if s % self.cfg.train.state_every_steps == 0 && !max_reached {
+                if s.is_multiple_of(self.cfg.train.state_every_steps) && !max_reached {
                     hooks.save_state(&self.snapshot()?)?;
                 }
                 let every = self.cfg.train.publish_every_steps;
-                if self.progress.stage == Stage::Policy && every > 0 && s % every == 0 {
+                if self.progress.stage == Stage::Policy && every > 0 && s.is_multiple_of(every) {
                     self.publish(hooks, "steps")?;
                 }
                 if max_reached {
@@ -362,14 +362,14 @@ impl Trainer {
                     return Ok(RunEnd::Stopped);
                 }
             }
-            if let Some(m) = last.filter(|m| m.step % self.cfg.train.log_every_steps != 0) {
+            if let Some(m) = last.filter(|m| !m.step.is_multiple_of(self.cfg.train.log_every_steps)) {
                 hooks.on_step(&m)?;
             }
             let epoch = self.progress.loader.epoch;
             let epoch_done = self.progress.loader.epoch_done();
             if epoch_done && self.progress.stage == Stage::Policy {
                 let every = self.cfg.train.publish_every_epochs;
-                if every > 0 && (epoch + 1) % every == 0 && !self.stage_done() {
+                if every > 0 && (epoch + 1).is_multiple_of(every) && !self.stage_done() {
                     self.publish(hooks, "epoch")?;
                 }
             }

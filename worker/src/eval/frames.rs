@@ -9,7 +9,8 @@
 //! The dataset transform takes an `image::RgbImage`, which the worker cannot name (`image` is
 //! not one of its dependencies), so the lossless path carries the frame through a PNG in memory
 //! (`navifleet_sim::picture::encode_png` → `navifleet_dataset::image_io::decode_rgb`): the pixels
-//! arrive unchanged, at a cost well below a millisecond per frame next to the policy's tens.
+//! arrive unchanged. The round trip costs about 1 ms per 160×120 frame (PNG encode ≈ 0.6 ms,
+//! measured in a debug build), under 1 % of a control step of the small policy.
 
 use anyhow::{Context, Result, ensure};
 use navifleet_dataset::ReadLimits;

@@ -32,6 +32,8 @@ pub struct EvalService {
     pub trusted: TrustedKeys,
     /// Where fetched checkpoints are kept (and served from).
     pub cache: PathBuf,
+    /// The device policies are loaded onto (`--eval-device`).
+    pub device: Device,
 }
 
 /// Runs until the session closes or the task is aborted.
@@ -62,7 +64,7 @@ pub async fn run(session: zenoh::Session, keys: Keys, worker: WorkerId, svc: Eva
     while let Some(job) = rx.recv().await {
         tracing::info!(job = job.job, eval = job.eval, checkpoint = %job.checkpoint, episodes = job.episodes.len(), k = job.k, "eval job");
         let params = EpisodeParams::from_job(&job, worker.clone());
-        let setup = prepare(&job, &fetcher, &svc.trusted, &store, &mut loaded).await;
+        let setup = prepare(&job, &fetcher, &svc, &store, &mut loaded).await;
         for spec in &job.episodes {
             let result = match &setup {
                 Ok((policy, sim)) => {
@@ -94,7 +96,7 @@ pub async fn run(session: zenoh::Session, keys: Keys, worker: WorkerId, svc: Eva
 async fn prepare(
     job: &EvalJob,
     fetcher: &CheckpointFetcher,
-    trusted: &TrustedKeys,
+    svc: &EvalService,
     store: &Arc<CheckpointStore>,
     loaded: &mut Option<(CheckpointId, Policy)>,
 ) -> std::result::Result<(Policy, SimConfig), String> {
@@ -107,7 +109,7 @@ async fn prepare(
         return Ok((policy.clone(), sim));
     }
     let outcome = fetcher
-        .fetch(&job.checkpoint, trusted, store, |p| {
+        .fetch(&job.checkpoint, &svc.trusted, store, |p| {
             tracing::debug!(done = p.bytes_done, total = p.bytes_total, "fetching checkpoint");
         })
         .await
@@ -120,9 +122,10 @@ async fn prepare(
         "checkpoint verified"
     );
     let path = store.blob_path(&job.checkpoint).map_err(|e| e.to_string())?;
+    let device = svc.device.clone();
     let policy = tokio::task::spawn_blocking(move || -> std::result::Result<Policy, String> {
         let blob = std::fs::read(&path).map_err(|e| format!("reading {}: {e}", path.display()))?;
-        decode_policy_blob(&blob, &Device::flex()).map(|(_, p)| p).map_err(|e| format!("loading the checkpoint: {e}"))
+        decode_policy_blob(&blob, &device).map(|(_, p)| p).map_err(|e| format!("loading the checkpoint: {e}"))
     })
     .await
     .map_err(|e| format!("loading task failed: {e}"))??;

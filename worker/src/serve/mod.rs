@@ -74,6 +74,9 @@ pub struct ServeArgs {
     /// `navifleet-checkpoints` in the working directory.
     #[arg(long, value_name = "DIR", env = "NAVIFLEET_CHECKPOINT_CACHE", default_value = "navifleet-checkpoints")]
     pub checkpoint_cache: PathBuf,
+    /// Device evaluation rollouts run on: flex (CPU), tch, tch-cuda:N, cuda:N (cargo features).
+    #[arg(long, value_name = "DEVICE", env = "NAVIFLEET_EVAL_DEVICE", default_value = "flex")]
+    pub eval_device: String,
     /// Network settings.
     #[command(flatten)]
     pub net: NetworkArgs,
@@ -119,7 +122,8 @@ pub fn run(args: &ServeArgs) -> Result<ServeReport> {
     } else {
         let trusted = navifleet_protocol::transfer::TrustedKeys::load(&args.trusted_keys, &[] as &[&str])
             .context("loading --trusted-key")?;
-        Some(crate::eval::net::EvalService { trusted, cache: args.checkpoint_cache.clone() })
+        let device = args.eval_device.parse::<navifleet_policy::device::DeviceSpec>()?.device()?;
+        Some(crate::eval::net::EvalService { trusted, cache: args.checkpoint_cache.clone(), device })
     };
     // Zenoh runs its own runtimes; this one only drives the worker's few tasks.
     let runtime = tokio::runtime::Builder::new_multi_thread()
