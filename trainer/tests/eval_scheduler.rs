@@ -28,7 +28,7 @@ fn result_for(job: &EvalJob, index: u32, worker: &WorkerId) -> EvalResult {
         seed: spec.seed,
         prior: job.prior,
         k: job.k,
-        success: index % 2 == 0,
+        success: index.is_multiple_of(2),
         termination: "goal_reached".into(),
         collisions: 0,
         path_length_m: 5.0,
@@ -104,10 +104,8 @@ async fn lost_workers_episodes_run_elsewhere_and_count_once() {
 
     // B serves every job it gets, answering each episode twice (a retried publish).
     let mut served = BTreeSet::new();
-    let mut jobs_b = 0;
     while !run.is_finished() {
         let Ok(Some(job)) = tokio::time::timeout(Duration::from_secs(5), b.jobs.recv()).await else { break };
-        jobs_b += 1;
         for e in &job.episodes {
             b.send(&keys, &result_for(&job, e.index, &b.id)).await;
             b.send(&keys, &result_for(&job, e.index, &b.id)).await;
