@@ -144,14 +144,11 @@ async fn a_stalled_worker_is_timed_out_and_nothing_is_lost() {
     let run = tokio::spawn(async move { run_evaluations(&hub, &k2, &r2, &sched, |_, _| {}).await });
     let _ = tokio::time::timeout(Duration::from_secs(10), silent.jobs.recv()).await.unwrap().unwrap();
     let mut late = FakeWorker::start(&net, &keys, "late").await;
-    let job = loop {
-        // The silent worker is offered the job again after its deadline too; whoever gets it
-        // first, the late worker eventually does.
-        if let Ok(Some(j)) = tokio::time::timeout(Duration::from_secs(10), late.jobs.recv()).await {
-            break j;
-        }
-        panic!("the stalled job was never re-sent");
-    };
+    // The stalled job is re-sent after its deadline; the late worker gets it.
+    let job = tokio::time::timeout(Duration::from_secs(10), late.jobs.recv())
+        .await
+        .expect("the stalled job was never re-sent")
+        .unwrap();
     for e in &job.episodes {
         late.send(&keys, &result_for(&job, e.index, &late.id)).await;
     }
