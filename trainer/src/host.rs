@@ -14,7 +14,7 @@ use navifleet_protocol::{CheckpointId, Keys};
 use navifleet_trainer::config::TrainerConfig;
 use navifleet_trainer::eval::{EvalOutcome, EvalRequest, SchedulerConfig, plan, run_evaluations};
 use navifleet_trainer::publish::{Publisher, wire_prior};
-use navifleet_trainer::report::{MetricsLog, MetricsRecord, Stage as LogStage, write_loss_charts};
+use navifleet_trainer::report::{MetricsLog, MetricsRecord, write_loss_charts};
 use navifleet_trainer::train::state::{Snapshot, Stage, StateDir, TrainProgress};
 use navifleet_trainer::train::{Hooks, PublishRequest, StepMetrics};
 use tokio::task::JoinHandle;
@@ -167,7 +167,7 @@ impl Hooks for RunHost {
         let record = MetricsRecord {
             step: m.global_step,
             epoch: m.epoch,
-            stage: if policy { LogStage::Policy } else { LogStage::Cvae },
+            stage: m.stage,
             lr: m.lr,
             loss_total: f64::from(m.loss),
             loss_distance: policy.then_some(f64::from(m.distance)),

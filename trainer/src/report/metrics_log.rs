@@ -32,25 +32,7 @@ pub const MAX_LOG_BYTES: u64 = 1 << 30;
 pub const CSV_HEADER: &str = "step,epoch,stage,lr,loss_total,loss_distance,loss_action,loss_states,loss_kl,\
 samples_per_s,data_wait_fraction,wall_time_s";
 
-/// Training stage a record belongs to: the CVAE prior is pre-trained first, then the policy.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Stage {
-    /// CVAE prior pre-training (loss = reconstruction + KL).
-    Cvae,
-    /// Policy (bridge) training (loss = α·distance + (1 − α)·bridge [+ prior terms]).
-    Policy,
-}
-
-impl Stage {
-    /// The name used in JSON and CSV (`cvae`, `policy`).
-    pub fn name(self) -> &'static str {
-        match self {
-            Stage::Cvae => "cvae",
-            Stage::Policy => "policy",
-        }
-    }
-}
+pub use crate::train::state::Stage;
 
 /// The metrics of one logged step. `step` is the global optimiser step, monotonic across stages
 /// and epochs: resuming keeps the records with `step <=` the checkpoint's step.

@@ -186,6 +186,7 @@ impl Trainer {
             kl: cvae_stage.then(|| KlSchedule::new(&policy.prior.cvae)),
             samples: 0,
             last_checkpoint: None,
+            last_published_step: 0,
             model_digest: model_digest(&policy),
         };
         let ema = ema::Ema::new(model.valid(), 0);
@@ -296,15 +297,10 @@ impl Trainer {
                     hooks.save_state(&self.snapshot()?)?;
                 }
                 Stage::Policy => {
-                    if self.progress.last_checkpoint.is_none() || self.cfg.train.publish_every_steps == 0 {
-                        let blob = self.policy_blob()?;
-                        let id = hooks.publish(PublishRequest {
-                            blob,
-                            progress: &self.progress,
-                            config: &self.policy,
-                            reason: "final",
-                        })?;
-                        self.progress.last_checkpoint = Some(id);
+                    let published = self.progress.last_checkpoint.is_some()
+                        && self.progress.last_published_step == self.progress.global_step;
+                    if !published {
+                        self.publish(hooks, "final")?;
                         hooks.save_state(&self.snapshot()?)?;
                     }
                     return Ok(RunEnd::Finished);
@@ -385,6 +381,7 @@ impl Trainer {
         let blob = self.policy_blob()?;
         let id = hooks.publish(PublishRequest { blob, progress: &self.progress, config: &self.policy, reason })?;
         self.progress.last_checkpoint = Some(id);
+        self.progress.last_published_step = self.progress.global_step;
         Ok(())
     }
 

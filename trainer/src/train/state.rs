@@ -26,7 +26,7 @@ pub const STATE_FORMAT: u32 = 1;
 const KEEP_OLDER: usize = 1;
 
 /// Which stage a run is in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Stage {
     /// Pre-training the CVAE prior.
@@ -69,6 +69,10 @@ pub struct TrainProgress {
     pub samples: u64,
     /// The newest published checkpoint (the parent of the next).
     pub last_checkpoint: Option<String>,
+    /// Global step at which `last_checkpoint` was published (so a finished run that is resumed
+    /// again does not publish the same weights twice).
+    #[serde(default)]
+    pub last_published_step: u64,
     /// sha256 of the model configuration JSON: a resume with another model is refused.
     pub model_digest: String,
 }
@@ -214,6 +218,7 @@ mod tests {
             kl: None,
             samples: step * 4,
             last_checkpoint: None,
+            last_published_step: 0,
             model_digest: "x".into(),
         }
     }

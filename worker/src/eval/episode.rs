@@ -102,15 +102,10 @@ pub fn parse_task(name: &str) -> Result<TaskKind> {
     }
 }
 
-/// Runs one episode of `spec` with `policy` in the simulator configured by `sim` and scores it.
-///
-/// The task is `TaskSampler::new(scene, world_seed, sim).sample(task, seed)`, prepared with
-/// [`Task::prepare`]; its topological map and every camera frame go through the training
-/// transform ([`FrameTransform`]) into the navigator; the sampler RNG is seeded from `spec.seed`,
-/// so the same spec, config and checkpoint give the same result (except `inference_ms`, a wall
-/// time). The navigator's rate and limits are the simulated robot's (`sim.robot`).
-pub fn run_episode(policy: &Policy, sim: &SimConfig, spec: &EvalEpisodeSpec, params: &EpisodeParams) -> EvalResult {
-    let mut result = EvalResult {
+/// A result for `spec` with every metric zero and no error: what [`run_episode`] fills in, and
+/// what the job loop turns into an errored result when an episode cannot run at all.
+pub fn blank_result(spec: &EvalEpisodeSpec, params: &EpisodeParams) -> EvalResult {
+    EvalResult {
         eval: params.eval,
         job: params.job,
         episode: spec.index,
@@ -132,7 +127,18 @@ pub fn run_episode(policy: &Policy, sim: &SimConfig, spec: &EvalEpisodeSpec, par
         inference_ms: 0.0,
         trace: Vec::new(),
         error: None,
-    };
+    }
+}
+
+/// Runs one episode of `spec` with `policy` in the simulator configured by `sim` and scores it.
+///
+/// The task is `TaskSampler::new(scene, world_seed, sim).sample(task, seed)`, prepared with
+/// [`Task::prepare`]; its topological map and every camera frame go through the training
+/// transform ([`FrameTransform`]) into the navigator; the sampler RNG is seeded from `spec.seed`,
+/// so the same spec, config and checkpoint give the same result (except `inference_ms`, a wall
+/// time). The navigator's rate and limits are the simulated robot's (`sim.robot`).
+pub fn run_episode(policy: &Policy, sim: &SimConfig, spec: &EvalEpisodeSpec, params: &EpisodeParams) -> EvalResult {
+    let mut result = blank_result(spec, params);
     match drive(policy, sim, spec, params) {
         Ok(run) => {
             let m = &run.metrics;

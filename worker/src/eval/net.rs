@@ -16,11 +16,13 @@ use burn::tensor::Device;
 use navifleet_policy::Policy;
 use navifleet_policy::checkpoint::decode_policy_blob;
 use navifleet_protocol::transfer::{CheckpointFetcher, CheckpointServer, CheckpointStore, FetchConfig, TrustedKeys};
-use navifleet_protocol::{CheckpointId, EvalJob, EvalResult, Keys, TrafficClass, Validate, WorkerId, decode, encode};
+use navifleet_protocol::{
+    CheckpointId, EvalEpisodeSpec, EvalJob, EvalResult, Keys, TrafficClass, Validate, WorkerId, decode, encode,
+};
 use navifleet_sim::SimConfig;
 use tokio::sync::mpsc;
 
-use super::episode::{EpisodeParams, run_episode};
+use super::episode::{EpisodeParams, blank_result, run_episode};
 
 /// Jobs waiting behind the running one; more are dropped (the trainer re-sends on its deadline).
 const MAX_QUEUED_JOBS: usize = 16;
@@ -134,12 +136,7 @@ async fn prepare(
 }
 
 /// A result that says the episode could not be run, and why.
-fn errored_for(
-    job: &EvalJob,
-    spec: &navifleet_protocol::EvalEpisodeSpec,
-    worker: &WorkerId,
-    reason: String,
-) -> EvalResult {
+fn errored_for(job: &EvalJob, spec: &EvalEpisodeSpec, worker: &WorkerId, reason: String) -> EvalResult {
     tracing::warn!(job = job.job, episode = spec.index, "episode not run: {reason}");
     let mut reason = reason;
     let mut cut = reason.len().min(navifleet_protocol::MAX_TEXT_LEN);
@@ -147,27 +144,8 @@ fn errored_for(
         cut -= 1;
     }
     reason.truncate(cut);
-    EvalResult {
-        eval: job.eval,
-        job: job.job,
-        episode: spec.index,
-        worker: worker.clone(),
-        checkpoint: job.checkpoint.clone(),
-        scene: spec.scene.clone(),
-        world_seed: spec.world_seed,
-        task: spec.task.clone(),
-        seed: spec.seed,
-        prior: job.prior,
-        k: job.k,
-        success: false,
-        termination: "error".into(),
-        collisions: 0,
-        path_length_m: 0.0,
-        final_goal_distance_m: 0.0,
-        time_s: 0.0,
-        steps: 0,
-        inference_ms: 0.0,
-        trace: Vec::new(),
-        error: Some(reason),
-    }
+    let mut result = blank_result(spec, &EpisodeParams::from_job(job, worker.clone()));
+    result.termination = "error".into();
+    result.error = Some(reason);
+    result
 }
