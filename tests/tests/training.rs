@@ -103,3 +103,40 @@ fn a_resumed_run_takes_exactly_the_steps_of_an_uninterrupted_one() {
     let d: f32 = (pa.model().distance(c.clone()) - pb.model().distance(c)).abs().max().into_scalar();
     assert_eq!(d, 0.0, "final EMA weights differ");
 }
+
+/// The CVAE prior: one run pre-trains the CVAE, then trains the policy with it frozen; stopped
+/// in the CVAE stage and resumed, it takes the same steps in both stages.
+#[test]
+fn the_cvae_run_resumes_bit_exact_across_its_two_stages() {
+    let _guard = navifleet_tests::exclusive();
+    let mut cfg = config();
+    cfg.model.prior = navifleet_policy::PriorKind::Cvae;
+    cfg.cvae.max_steps = Some(4);
+    cfg.cvae.lr = 1e-3;
+    cfg.train.max_steps = Some(3);
+    let device = Device::flex().autodiff();
+
+    let mut whole = Recorder::default();
+    let mut t = Trainer::new(cfg.clone(), device.clone()).unwrap();
+    assert_eq!(t.run(&mut loader(&cfg), &mut whole).unwrap(), RunEnd::Finished);
+    let stages: Vec<Stage> = whole.metrics.iter().map(|m| m.stage).collect();
+    assert_eq!(stages, [[Stage::Cvae; 4].as_slice(), &[Stage::Policy; 3]].concat());
+    assert!(whole.metrics.iter().all(|m| m.loss.is_finite()));
+    let globals: Vec<u64> = whole.metrics.iter().map(|m| m.global_step).collect();
+    assert_eq!(globals, (1..=7).collect::<Vec<_>>(), "the global step runs on across stages");
+
+    let mut first = Recorder { stop_at: Some(2), ..Recorder::default() };
+    let mut t = Trainer::new(cfg.clone(), device.clone()).unwrap();
+    assert_eq!(t.run(&mut loader(&cfg), &mut first).unwrap(), RunEnd::Stopped);
+    let snap = first.snapshot.clone().unwrap();
+    assert_eq!((snap.progress.stage, snap.progress.step), (Stage::Cvae, 2));
+    let mut second = Recorder::default();
+    let mut t = Trainer::resume(cfg.clone(), device, &snap).unwrap();
+    assert_eq!(t.run(&mut loader(&cfg), &mut second).unwrap(), RunEnd::Finished);
+    let key = |m: &StepMetrics| (m.stage, m.step, m.loss.to_bits(), m.action.to_bits(), m.states.to_bits());
+    let resumed: Vec<_> = first.metrics.iter().chain(&second.metrics).map(key).collect();
+    let reference: Vec<_> = whole.metrics.iter().map(key).collect();
+    assert_eq!(resumed, reference);
+    let (_, p) = decode_policy_blob(second.blobs.last().unwrap(), &Device::flex()).unwrap();
+    assert!(p.cvae().is_some(), "the published policy carries its CVAE");
+}
