@@ -19,16 +19,20 @@ pub fn report_dir(run_dir: &Path, id: &CheckpointId) -> PathBuf {
 }
 
 /// Writes the report of `outcome` into `dir` and, with a publisher, records the summary (over
-/// the bridge rows, k > 0) in the checkpoint's manifest. Returns the Markdown table.
+/// the bridge rows, k > 0) in the checkpoint's manifest. `ddpm`: the checkpoint is the DDPM
+/// baseline (named so in the tables). Returns the Markdown table.
 pub fn write_report(
     outcome: &EvalOutcome,
     requests: &[EvalRequest],
+    ddpm: bool,
     dir: &Path,
     trajectories: usize,
     publisher: Option<&mut Publisher>,
 ) -> Result<String> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let table = write_eval_report(&outcome.results, dir, "table")?;
+    let ddpm_ids: std::collections::HashSet<CheckpointId> =
+        requests.iter().filter(|_| ddpm).map(|r| r.checkpoint.clone()).collect();
+    let table = write_eval_report(&outcome.results, &ddpm_ids, dir, "table")?;
     let mut jsonl = String::new();
     for r in &outcome.results {
         jsonl.push_str(&serde_json::to_string(r)?);
@@ -58,4 +62,10 @@ pub fn write_report(
         "evaluation report written"
     );
     Ok(table.to_markdown("evaluation"))
+}
+
+/// Whether a checkpoint's model (its manifest's config JSON) is the DDPM baseline.
+pub fn is_ddpm(model_config_json: &str) -> bool {
+    serde_json::from_str::<navifleet_policy::PolicyConfig>(model_config_json)
+        .is_ok_and(|c| c.method == navifleet_policy::Method::Ddpm)
 }

@@ -136,8 +136,9 @@ impl RunHost {
         let outcome = self.runtime.block_on(p.task).context("the evaluation task panicked")??;
         let Some(first) = p.requests.first() else { return Ok(()) };
         let dir = evaluate::report_dir(&self.run_dir, &first.checkpoint);
-        let table =
-            evaluate::write_report(&outcome, &p.requests, &dir, self.cfg.eval.trajectories, Some(&mut self.publisher))?;
+        let ddpm = self.cfg.model.method == navifleet_policy::Method::Ddpm;
+        let trajectories = self.cfg.eval.trajectories;
+        let table = evaluate::write_report(&outcome, &p.requests, ddpm, &dir, trajectories, Some(&mut self.publisher))?;
         self.bar.println(format!("evaluation of {} ({}):\n{table}", first.checkpoint, dir.display()));
         self.eval_tables.push(table);
         Ok(())

@@ -97,7 +97,7 @@ fn evaluation_results_become_tables_and_a_summary() {
     results.extend((10..15).map(|i| result(i, 0, i == 10)));
     results.push(result(3, 10, false)); // a late duplicate of episode 3
     let tmp = tempfile::tempdir().unwrap();
-    let table = write_eval_report(&results, tmp.path(), "eval-3").unwrap();
+    let table = write_eval_report(&results, &Default::default(), tmp.path(), "eval-3").unwrap();
     assert_eq!(table.duplicates, 1);
     let bridge = table.rows.iter().find(|r| r.group.k == 10).unwrap();
     assert_eq!((bridge.episodes, bridge.successes), (10, 8));

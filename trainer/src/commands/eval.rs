@@ -142,7 +142,8 @@ pub fn run(args: &EvalArgs) -> Result<String> {
         }
     };
     let dir = args.out.clone().unwrap_or_else(|| evaluate::report_dir(&cfg.run_dir(), &id));
-    let table = evaluate::write_report(&outcome, &requests, &dir, cfg.eval.trajectories, publisher.as_mut())?;
+    let ddpm = evaluate::is_ddpm(&manifest.content.model_config_json);
+    let table = evaluate::write_report(&outcome, &requests, ddpm, &dir, cfg.eval.trajectories, publisher.as_mut())?;
     drop(publisher);
     runtime.block_on(async { session.close().await.ok() });
     Ok(format!("{table}\nreport: {}", dir.display()))

@@ -85,6 +85,8 @@ pub struct EvalGroup {
     pub prior: WirePrior,
     /// Sampler steps; 0 is the prior alone ("source").
     pub k: u32,
+    /// The checkpoint is the DDPM baseline (its prior is always Gaussian noise), not a bridge.
+    pub ddpm: bool,
 }
 
 impl EvalGroup {
@@ -95,12 +97,16 @@ impl EvalGroup {
             task: r.task.clone(),
             prior: r.prior,
             k: r.k,
+            ddpm: false,
         }
     }
 
     /// The method as the paper names it: `Gaussian prior, k=10`, or `Gaussian prior alone
     /// (source)` for k = 0.
     pub fn method(&self) -> String {
+        if self.ddpm {
+            return format!("DDPM baseline, k={}", self.k);
+        }
         let prior = prior_label(self.prior);
         if self.k == 0 { format!("{prior} alone (source)") } else { format!("{prior}, k={}", self.k) }
     }
@@ -255,6 +261,15 @@ impl EvalTable {
         rows.sort_by(|a, b| a.group.sort_key().cmp(&b.group.sort_key()));
         errored.sort_by_key(|e| (e.eval, e.episode));
         EvalTable { results: results.len(), duplicates, rows, errored }
+    }
+
+    /// Names the rows of these checkpoints as the DDPM baseline (the results themselves do not
+    /// say which method a checkpoint was trained with; its manifest does).
+    pub fn label_ddpm(mut self, ddpm: &std::collections::HashSet<CheckpointId>) -> EvalTable {
+        for g in self.rows.iter_mut().map(|r| &mut r.group).chain(self.errored.iter_mut().map(|e| &mut e.group)) {
+            g.ddpm = ddpm.contains(&g.checkpoint);
+        }
+        self
     }
 
     /// Episodes aggregated over all rows (errored ones excluded).
@@ -436,7 +451,7 @@ fn checkpoint_section(md: &mut String, ckpt: &CheckpointId, rows: &[EvalRow]) {
     for &(scene, prior, k) in &methods {
         let label = if last_scene == Some(scene) { String::new() } else { md_cell(&capitalised(scene)) };
         last_scene = Some(scene);
-        let g = EvalGroup { checkpoint: ckpt.clone(), scene: scene.into(), task: String::new(), prior, k };
+        let g = EvalGroup { checkpoint: ckpt.clone(), scene: scene.into(), task: String::new(), prior, k, ddpm: false };
         let _ = write!(md, "| {label} | {} |", g.method());
         for t in &tasks {
             match rows
@@ -538,9 +553,14 @@ pub fn eval_summary(results: &[EvalResult]) -> EvalSummary {
 }
 
 /// Aggregates `results` and writes `<name>.md` and `<name>.csv` into `out_dir` (atomically);
-/// returns the table. `name` must be a plain file name stem (`[A-Za-z0-9_.-]`, not starting
-/// with `.`).
-pub fn write_eval_report(results: &[EvalResult], out_dir: &Path, name: &str) -> Result<EvalTable> {
+/// returns the table. Rows of the checkpoints in `ddpm` are named as the DDPM baseline. `name`
+/// must be a plain file name stem (`[A-Za-z0-9_.-]`, not starting with `.`).
+pub fn write_eval_report(
+    results: &[EvalResult],
+    ddpm: &std::collections::HashSet<CheckpointId>,
+    out_dir: &Path,
+    name: &str,
+) -> Result<EvalTable> {
     let plain = !name.is_empty()
         && name.len() <= 128
         && !name.starts_with('.')
@@ -548,7 +568,7 @@ pub fn write_eval_report(results: &[EvalResult], out_dir: &Path, name: &str) -> 
     if !plain {
         return Err(ReportError::Invalid(format!("report name {name:?} is not a plain file name ([A-Za-z0-9_.-])")));
     }
-    let table = EvalTable::from_results(results);
+    let table = EvalTable::from_results(results).label_ddpm(ddpm);
     write_file(&out_dir.join(format!("{name}.md")), table.to_markdown(name).as_bytes())?;
     write_file(&out_dir.join(format!("{name}.csv")), table.to_csv().as_bytes())?;
     Ok(table)
@@ -723,15 +743,29 @@ ckpt-a,indoor,adaptation,gaussian,10,\"Gaussian prior, k=10\",1,1,1,1.000000,0.2
     #[test]
     fn reports_are_written_under_plain_names_only() {
         let tmp = tempfile::tempdir().unwrap();
-        let t = write_eval_report(&fixture(), tmp.path(), "step-1000").unwrap();
+        let t = write_eval_report(&fixture(), &Default::default(), tmp.path(), "step-1000").unwrap();
         let md = std::fs::read_to_string(tmp.path().join("step-1000.md")).unwrap();
         let csv = std::fs::read_to_string(tmp.path().join("step-1000.csv")).unwrap();
         assert_eq!((md, csv), (t.to_markdown("step-1000"), t.to_csv()));
         for bad in ["", "../x", "a/b", ".hidden", "a b"] {
-            assert!(matches!(write_eval_report(&[], tmp.path(), bad), Err(ReportError::Invalid(_))), "{bad:?}");
+            assert!(
+                matches!(write_eval_report(&[], &Default::default(), tmp.path(), bad), Err(ReportError::Invalid(_))),
+                "{bad:?}"
+            );
         }
-        let empty = write_eval_report(&[], tmp.path(), "empty").unwrap();
+        let empty = write_eval_report(&[], &Default::default(), tmp.path(), "empty").unwrap();
         assert!(empty.to_markdown("empty").contains("No episodes."));
         assert_eq!(empty.to_csv(), format!("{CSV_HEADER}\n"));
+    }
+
+    #[test]
+    fn ddpm_checkpoints_are_named_as_the_baseline() {
+        let results = fixture();
+        let ids: std::collections::HashSet<CheckpointId> =
+            results.iter().map(|r| r.checkpoint.clone()).take(1).collect();
+        let md = EvalTable::from_results(&results).label_ddpm(&ids).to_markdown("t");
+        assert!(md.contains("DDPM baseline, k="), "{md}");
+        let plain = EvalTable::from_results(&results).to_markdown("t");
+        assert!(!plain.contains("DDPM"), "{plain}");
     }
 }
