@@ -614,7 +614,10 @@ mod tests {
     fn steps_run_and_are_deterministic() {
         let policy = small_policy();
         let [w, h] = policy.config().image_size;
-        let map: Vec<Vec<u8>> = (0..6).map(|i| image(i, [h, w])).collect();
+        // 20 nodes: the goal (19) lies beyond every window three steps can reach (the closest
+        // node advances at most radius + 1 = 5 per step), so random weights can never end the
+        // run early and every step infers.
+        let map: Vec<Vec<u8>> = (0..20).map(|i| image(i, [h, w])).collect();
         let refs: Vec<&[u8]> = map.iter().map(Vec::as_slice).collect();
         let cfg = NavigatorConfig { num_samples: 3, steps: 2, ..NavigatorConfig::default() };
         let run = |seed: u64| {
@@ -628,9 +631,9 @@ mod tests {
             assert_eq!(s.samples.len(), 3);
             assert!(s.samples.iter().all(|c| c.len() == 8 && c.iter().flatten().all(|v| v.is_finite())));
             assert_eq!(s.samples[0][2], [s.waypoint[0] as f32, s.waypoint[1] as f32]);
-            assert!(s.closest_node <= 5 && s.subgoal_node <= 5 && s.subgoal_node >= s.closest_node);
+            assert!(s.closest_node <= 15 && s.subgoal_node <= 16 && s.subgoal_node >= s.closest_node);
             assert!((0.0..=0.3).contains(&s.command.v) && s.command.w.abs() <= 0.4);
-            assert_eq!(s.reached_goal, s.closest_node == 5);
+            assert!(!s.reached_goal);
             assert!(s.inference_time > Duration::ZERO);
         }
         let strip =
