@@ -497,7 +497,11 @@ fn killed_publisher_leaves_only_complete_checkpoints() {
     let root = dir.path().join("store");
     let trusted = trust(&key(7));
     let (mut seen, mut torn_total) = (0, 0);
-    for round in 0..5u64 {
+    // At least 5 rounds, and on until a kill has landed inside a publish (most do: writing and
+    // fsyncing dominate a publish's time, but on a loaded machine a few rounds may all land
+    // between two publishes).
+    let mut round = 0u64;
+    while round < 5 || (torn_total == 0 && round < 40) {
         let mut child = std::process::Command::new(std::env::current_exe().unwrap())
             .args(["--exact", "crash_child_publishes_forever", "--ignored", "--test-threads=1", "--quiet"])
             .env(CRASH_ENV, &root)
@@ -517,7 +521,7 @@ fn killed_publisher_leaves_only_complete_checkpoints() {
             assert!(child.try_wait().unwrap().is_none(), "the child exited");
             std::thread::sleep(Duration::from_millis(5));
         }
-        std::thread::sleep(Duration::from_millis(2 + 5 * round));
+        std::thread::sleep(Duration::from_millis(2 + 5 * (round % 5)));
         child.kill().unwrap();
         child.wait().unwrap();
         let torn = std::fs::read_dir(&root)
@@ -540,10 +544,10 @@ fn killed_publisher_leaves_only_complete_checkpoints() {
             store.verify_blob(&m.content.id).unwrap();
         }
         seen = listed.len();
+        round += 1;
     }
-    // Most kills land inside a publish (writing and fsyncing dominate its time); at least one
-    // must have, or this test proved nothing.
-    assert!(torn_total > 0, "no kill landed mid-publish");
+    // At least one kill must have landed mid-publish, or this test proved nothing.
+    assert!(torn_total > 0, "no kill landed mid-publish in {round} rounds");
 }
 
 // ---------------------------------------------------------------------------------------------
