@@ -2,7 +2,8 @@
 # Table 2 (+ a slice of Table 1) on the built-in simulator, CPU only:
 #   1. expert demonstrations: 50 training episodes in indoor worlds 101–102 (steering noise 0.3),
 #      12 held-out episodes in worlds 103–104, short routes (4–7 m);
-#   2. train `small` with the Gaussian prior (NaviBridger) and the DDPM baseline, same data, same
+#   2. train `small` with the Gaussian prior (NaviBridger; also with continuous training σ) and the
+#      DDPM baseline, same data, same
 #      seeds, same budget (500 steps of 32 samples, lr 3e-4);
 #   3. action MSE against the expert on the held-out episodes for k = 10, 7, 4, 1;
 #   4. closed-loop success on 10 unseen routes (task seeds 100–104 of worlds 101–102) for k = 10
@@ -24,7 +25,7 @@ mkdir -p "$data"
   --episodes-per-world 6 --seed 103 --sim-config "$exp/short-routes.toml" --threads 2
 
 # 2. Both trainings at once (one core each); each resumes if it was stopped.
-for m in gaussian ddpm; do
+for m in gaussian ddpm gaussian-continuous; do
   resume=(); [[ -d "runs/table2-$m/state" ]] && resume=(--resume)
   (cd "$exp" && "$bin/navifleet-trainer" train --config "$m.toml" "${resume[@]}" --listen tcp/127.0.0.1:0 --no-connect \
      --deployment "t2$m" > "$data/$m.log" 2>&1) &
@@ -32,7 +33,7 @@ done
 wait
 
 # 3. Action MSE on held-out episodes.
-for m in gaussian ddpm; do
+for m in gaussian ddpm gaussian-continuous; do
   "$bin/navifleet-trainer" action-mse --store "runs/table2-$m/checkpoints" --data "$data/heldout" --k 10,7,4,1 \
     --max-samples 512 --csv "$data/action-mse-$m.csv" | tee "$data/action-mse-$m.md"
 done
@@ -44,7 +45,7 @@ for w in 1 2; do
     --checkpoint-cache "$data/cache-$w" --deployment table2 --connect "tcp/127.0.0.1:$port" --exit-with-parent \
     > "$data/worker-$w.log" 2>&1 &
 done
-for m in gaussian ddpm; do
+for m in gaussian ddpm gaussian-continuous; do
   (cd "$exp" && "$bin/navifleet-trainer" eval --config "$m.toml" --k 10,2 --deployment table2 \
      --listen "tcp/127.0.0.1:$port" --no-connect) | tee "$data/eval-$m.md"
 done
