@@ -266,6 +266,9 @@ pub struct EvalConfig {
     pub max_steps: u32,
     /// Simulator config (TOML) sent with every job; default: the simulator's defaults.
     pub sim_config: Option<PathBuf>,
+    /// JPEG quality of the round trip evaluation frames take, like the recordings the policy
+    /// trained on (`navifleet-worker synth` records at 90); 0 feeds rendered frames losslessly.
+    pub jpeg_quality: u8,
     /// Milliseconds a worker may hold an episode before it is run elsewhere.
     pub episode_deadline_ms: u64,
     /// Trajectories drawn in the report's PNG.
@@ -289,6 +292,7 @@ impl Default for EvalConfig {
             num_samples: 8,
             max_steps: 600,
             sim_config: None,
+            jpeg_quality: 90,
             episode_deadline_ms: 600_000,
             trajectories: 4,
             timeout_s: 3600,
@@ -404,6 +408,9 @@ impl TrainerConfig {
         }
         if e.k.is_empty() && !e.source {
             bail!("eval.k is empty and eval.source is off: nothing to evaluate");
+        }
+        if e.jpeg_quality > 100 {
+            bail!("eval.jpeg_quality is {}, must be 0 (lossless) or 1..=100", e.jpeg_quality);
         }
         if e.num_samples == 0 || e.max_steps == 0 {
             bail!("eval.num_samples and eval.max_steps must be at least 1");

@@ -60,6 +60,9 @@ pub struct EvalJob {
     /// The simulator configuration (TOML), so every worker runs the same protocol whatever its
     /// local settings.
     pub sim_config: String,
+    /// JPEG quality of the round trip each camera frame takes before the model sees it, so
+    /// evaluation frames look like the (JPEG-recorded) training frames; 0 feeds them losslessly.
+    pub jpeg_quality: u8,
     /// The episodes.
     pub episodes: Vec<EvalEpisodeSpec>,
     /// Milliseconds from receipt before the trainer reschedules unfinished episodes elsewhere.
@@ -79,6 +82,9 @@ impl Validate for EvalJob {
             return Err(invalid(Kind::EvalJob, "k", format!("must be 0..={MAX_SAMPLER_STEPS}")));
         }
         check_len(Kind::EvalJob, "sim_config", &self.sim_config, MAX_SIM_CONFIG_LEN)?;
+        if self.jpeg_quality > 100 {
+            return Err(invalid(Kind::EvalJob, "jpeg_quality", "must be 0 (lossless) or 1..=100"));
+        }
         self.episodes.iter().try_for_each(|e| {
             check_len(Kind::EvalJob, "episodes[].scene", &e.scene, MAX_NAME_LEN)?;
             check_len(Kind::EvalJob, "episodes[].task", &e.task, MAX_NAME_LEN)

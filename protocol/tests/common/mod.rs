@@ -127,10 +127,13 @@ fn eval_messages() -> impl Strategy<Value = AnyMessage> {
     prop_oneof![
         (
             (any::<u64>(), any::<u64>(), ckpt(), prior(), 0u32..64, 1u32..64),
-            (any::<u32>(), text(), vec(spec, 1..4), any::<u64>()),
+            (any::<u32>(), text(), vec(spec, 1..4), any::<u64>(), 0u8..=100),
         )
             .prop_map(
-                |((eval, job, checkpoint, prior, k, num_samples), (max_steps, sim_config, episodes, deadline_ms))| {
+                |(
+                    (eval, job, checkpoint, prior, k, num_samples),
+                    (max_steps, sim_config, episodes, deadline_ms, jpeg_quality),
+                )| {
                     AnyMessage::EvalJob(EvalJob {
                         eval,
                         job,
@@ -140,6 +143,7 @@ fn eval_messages() -> impl Strategy<Value = AnyMessage> {
                         num_samples,
                         max_steps,
                         sim_config,
+                        jpeg_quality,
                         episodes,
                         deadline_ms,
                     })

@@ -23,6 +23,8 @@ pub struct EvalRequest {
     pub max_steps: u32,
     /// Simulator configuration (TOML) every worker runs with.
     pub sim_config: String,
+    /// JPEG round trip of the camera frames (0: lossless).
+    pub jpeg_quality: u8,
     /// The episodes, `index` = position.
     pub episodes: Vec<EvalEpisodeSpec>,
 }
@@ -62,6 +64,7 @@ pub fn plan(
             num_samples: cfg.num_samples,
             max_steps: cfg.max_steps,
             sim_config: sim_config.to_owned(),
+            jpeg_quality: cfg.jpeg_quality,
             episodes: eps.clone(),
         })
         .collect()

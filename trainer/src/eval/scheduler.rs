@@ -191,6 +191,7 @@ pub async fn run_evaluations(
                 num_samples: req.num_samples,
                 max_steps: req.max_steps,
                 sim_config: req.sim_config.clone(),
+                jpeg_quality: req.jpeg_quality,
                 episodes: picked.iter().map(|&i| req.episodes[i as usize].clone()).collect(),
                 deadline_ms: cfg.episode_deadline.as_millis() as u64,
             };

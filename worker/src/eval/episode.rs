@@ -50,8 +50,7 @@ pub struct EpisodeParams {
 }
 
 impl EpisodeParams {
-    /// The parameters of `job` as run by `worker` (frames lossless: the job does not carry a
-    /// JPEG quality).
+    /// The parameters of `job` as run by `worker` (its `jpeg_quality` 0 means lossless frames).
     pub fn from_job(job: &EvalJob, worker: WorkerId) -> Self {
         Self {
             eval: job.eval,
@@ -62,7 +61,7 @@ impl EpisodeParams {
             k: job.k,
             num_samples: job.num_samples,
             max_steps: job.max_steps,
-            jpeg_quality: None,
+            jpeg_quality: (job.jpeg_quality > 0).then_some(job.jpeg_quality),
         }
     }
 }
@@ -458,10 +457,14 @@ mod tests {
             num_samples: 8,
             max_steps: 100,
             sim_config: String::new(),
+            jpeg_quality: 90,
             episodes: vec![spec("indoor", "basic", 0)],
             deadline_ms: 1000,
         };
         let p = EpisodeParams::from_job(&job, WorkerId::new("w").unwrap());
         assert_eq!((p.eval, p.job, p.k, p.num_samples, p.max_steps, p.prior), (1, 2, 4, 8, 100, WirePrior::Rule));
+        assert_eq!(p.jpeg_quality, Some(90));
+        let lossless = EpisodeParams::from_job(&EvalJob { jpeg_quality: 0, ..job }, WorkerId::new("w").unwrap());
+        assert_eq!(lossless.jpeg_quality, None);
     }
 }
