@@ -133,6 +133,9 @@ impl Lease {
     }
 }
 
+/// Finished lease ids remembered to recognise late grant copies (a few minutes of leases).
+const FINISHED_MEMORY: usize = 1024;
+
 /// The worker's leases and credits (see the module docs).
 #[derive(Debug)]
 pub struct LeaseTable {
@@ -152,6 +155,9 @@ pub struct LeaseTable {
     sent_base: u64,
     /// Per-lease credits for leases not held.
     pending_credits: BTreeMap<u64, u64>,
+    /// Leases finished lately, oldest first (bounded by [`FINISHED_MEMORY`]): a late copy of
+    /// their grant (the trainer never reuses a lease id) is a duplicate, not a new lease.
+    finished: VecDeque<u64>,
     /// Samples being built or waiting to be sent.
     reserved: usize,
     next_token: u64,
@@ -173,6 +179,7 @@ impl LeaseTable {
             credit_trainer: None,
             sent_base: 0,
             pending_credits: BTreeMap::new(),
+            finished: VecDeque::new(),
             reserved: 0,
             next_token: 0,
             outbox: VecDeque::new(),
@@ -186,7 +193,7 @@ impl LeaseTable {
             self.counters.ignored += 1;
             return GrantOutcome::WrongIncarnation;
         }
-        if self.leases.contains_key(&g.lease) {
+        if self.leases.contains_key(&g.lease) || self.finished.contains(&g.lease) {
             self.counters.ignored += 1;
             return GrantOutcome::Duplicate;
         }
@@ -395,6 +402,10 @@ impl LeaseTable {
         self.counters.samples_sent += n as u64;
         if finished {
             self.remove(id);
+            if self.finished.len() >= FINISHED_MEMORY {
+                self.finished.pop_front();
+            }
+            self.finished.push_back(id);
             self.counters.leases_done += 1;
             let done = LeaseDone { lease: id, worker: self.worker.clone(), batches: seq, samples: sent };
             self.outbox.push_back(Outgoing::Done(done));
@@ -586,6 +597,9 @@ mod tests {
             Some(&Outgoing::Done(LeaseDone { lease: 5, worker: WorkerId::new("w").unwrap(), batches: 2, samples: 6 }))
         );
         assert_eq!((t.held(), t.reserved(), t.counters().samples_sent), (0, 0, 6));
+        // A late copy of the finished lease's grant is a duplicate, not a second lease.
+        assert_eq!(t.grant(grant(5, vec![9, 3, 7, 1, 0, 2], 4), lookup), GrantOutcome::Duplicate);
+        assert_eq!(t.held(), 0);
     }
 
     #[test]
