@@ -11,7 +11,6 @@ use navifleet_sim::SimConfig;
 use navifleet_trainer::eval::{EvalOutcome, EvalRequest};
 use navifleet_trainer::publish::Publisher;
 use navifleet_trainer::report::{TrajectoryPictureConfig, eval_summary, write_eval_report, write_trajectory_picture};
-use navifleet_trainer::train::state::write_file_atomic;
 
 /// Where a checkpoint's report goes: `<run>/eval/<first 12 hex digits of the id>/`.
 pub fn report_dir(run_dir: &Path, id: &CheckpointId) -> PathBuf {
@@ -38,7 +37,7 @@ pub fn write_report(
         jsonl.push_str(&serde_json::to_string(r)?);
         jsonl.push('\n');
     }
-    write_file_atomic(&dir.join("results.jsonl"), jsonl.as_bytes())?;
+    navifleet_dataset::write_atomic(&dir.join("results.jsonl"), jsonl.as_bytes())?;
     if let Some(req) = requests.first() {
         let sim: SimConfig = toml::from_str(&req.sim_config).context("the evaluation's sim config does not parse")?;
         let shown: Vec<&EvalResult> = outcome.results.iter().filter(|r| r.error.is_none()).take(trajectories).collect();

@@ -75,7 +75,7 @@ pub fn run(args: &ActionMseArgs) -> Result<String> {
         let _ = writeln!(csv, "{},{method},{:?},{},{},{}", id, sidecar.prior, r.k, r.mse, r.samples);
     }
     if let Some(p) = &args.csv {
-        navifleet_trainer::train::state::write_file_atomic(p, csv.as_bytes())?;
+        navifleet_dataset::write_atomic(p, csv.as_bytes())?;
     }
     Ok(md)
 }

@@ -9,7 +9,7 @@ pub mod train;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use navifleet_protocol::transfer::{PublicKey, TrainerKey};
+use navifleet_protocol::transfer::TrainerKey;
 
 /// The public key file written beside a secret key file (`trainer.key` → `trainer.pub`).
 pub fn public_key_path(secret: &std::path::Path) -> PathBuf {
@@ -26,9 +26,4 @@ pub fn load_key(path: &std::path::Path) -> Result<TrainerKey> {
         );
     }
     TrainerKey::load(path).with_context(|| format!("loading signing key {}", path.display()))
-}
-
-/// The public half, for logs.
-pub fn describe_key(key: &TrainerKey) -> PublicKey {
-    key.public()
 }

@@ -105,10 +105,7 @@ pub fn run(args: &TrainArgs) -> Result<String> {
         (None, true) => tracing::warn!("--resume: no saved state in {}, starting fresh", run_dir.display()),
         _ => {}
     }
-    navifleet_trainer::train::state::write_file_atomic(
-        &run_dir.join("config.toml"),
-        toml::to_string(&cfg)?.as_bytes(),
-    )?;
+    navifleet_dataset::write_atomic(&run_dir.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
 
     let device = cfg.run.device.parse::<DeviceSpec>()?.training_device()?;
     let mut trainer = match &snapshot {
@@ -131,7 +128,7 @@ pub fn run(args: &TrainArgs) -> Result<String> {
     let keys = args.net.keys()?;
     let session = runtime.block_on(navifleet_protocol::open_session(&net)).context("opening the Zenoh session")?;
     let key = super::load_key(&cfg.checkpoint.key)?;
-    tracing::info!(public_key = %super::describe_key(&key), run = %run_dir.display(), "trainer starting");
+    tracing::info!(public_key = %key.public(), run = %run_dir.display(), "trainer starting");
     let store = Arc::new(CheckpointStore::open(cfg.store_dir())?);
     let server = runtime.block_on(CheckpointServer::start(&session, keys.clone(), store.clone()))?;
     let publisher = Publisher::new(

@@ -135,7 +135,7 @@ impl StateDir {
         }
         fs::rename(&tmp, &dest)?;
         fsync_dir(&self.root)?;
-        write_file_atomic(&self.root.join("LATEST"), name.as_bytes())?;
+        navifleet_dataset::write_atomic(&self.root.join("LATEST"), name.as_bytes())?;
         self.prune(&name)?;
         Ok(dest)
     }
@@ -183,19 +183,6 @@ impl StateDir {
         }
         Ok(())
     }
-}
-
-/// Writes `bytes` to `path` atomically (temp file, fsync, rename, fsync dir).
-pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".tmp-{name}-{}", std::process::id()));
-    let mut f = fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    f.write_all(bytes)?;
-    f.sync_all()?;
-    drop(f);
-    fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
-    fsync_dir(dir)
 }
 
 fn fsync_dir(dir: &Path) -> Result<()> {
