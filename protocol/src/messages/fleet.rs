@@ -13,6 +13,17 @@ use crate::kind::{Kind, Validate};
 
 /// Largest episode upload chunk.
 pub const MAX_EPISODE_CHUNK: u32 = 16 << 20;
+/// Most groups a robot may belong to.
+pub const MAX_ROBOT_GROUPS: usize = 32;
+/// Longest group name (ASCII letters, digits, `_-.`).
+pub const MAX_GROUP_LEN: usize = 64;
+
+/// Whether `name` is a valid robot group name: 1..=[`MAX_GROUP_LEN`] of `[A-Za-z0-9_.-]`.
+pub fn valid_group_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= MAX_GROUP_LEN
+        && name.bytes().all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.'))
+}
 
 /// Where in a staged rollout a robot's desired checkpoint comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -79,6 +90,8 @@ pub enum AgentState {
 pub struct FleetStatus {
     /// The robot.
     pub robot: RobotId,
+    /// Groups (tags) from the agent's config: rollouts and pins address robots by group.
+    pub groups: Vec<String>,
     /// Increases with every status.
     pub seq: u64,
     /// The checkpoint in the control loop.
@@ -95,6 +108,9 @@ pub struct FleetStatus {
     pub latency_p50_us: u32,
     /// Inference latency, 99th percentile, microseconds: a regression signal for the rollout.
     pub latency_p99_us: u32,
+    /// Control ticks with the active checkpoint whose inference overran the latency budget (the
+    /// robot stopped instead of acting on a stale command).
+    pub overruns: u64,
     /// Episodes run with the active checkpoint.
     pub episodes: u64,
     /// Of which reached their goal.
@@ -105,6 +121,11 @@ pub struct FleetStatus {
     pub interventions: u64,
     /// Bytes of recorded episodes not yet acknowledged (disk pressure on the robot).
     pub spool_bytes: u64,
+    /// Recorded episodes not yet acknowledged.
+    pub spool_episodes: u32,
+    /// The last checkpoint the agent refused (bad signature or hash, failed to load, non-finite
+    /// actions, health limits), with the reason in `message`: the controller rolls back on it.
+    pub rejected: Option<CheckpointId>,
     /// Milliseconds since the agent started.
     pub uptime_ms: u64,
     /// Last error or warning, empty if none.
@@ -113,6 +134,14 @@ pub struct FleetStatus {
 
 impl Validate for FleetStatus {
     fn validate(&self) -> Result<()> {
+        if self.groups.len() > MAX_ROBOT_GROUPS {
+            let reason = format!("has {} entries, at most {MAX_ROBOT_GROUPS} allowed", self.groups.len());
+            return Err(invalid(Kind::FleetStatus, "groups", reason));
+        }
+        if let Some(g) = self.groups.iter().find(|g| !valid_group_name(g)) {
+            let reason = format!("`{}` is not 1-{MAX_GROUP_LEN} of [A-Za-z0-9_.-]", g.escape_debug());
+            return Err(invalid(Kind::FleetStatus, "groups", reason));
+        }
         check_len(Kind::FleetStatus, "message", &self.message, super::data::MAX_TEXT_LEN)
     }
 }
@@ -185,3 +214,45 @@ pub struct EpisodeAck {
 }
 
 impl Validate for EpisodeAck {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn status(groups: &[&str]) -> FleetStatus {
+        FleetStatus {
+            robot: RobotId::new("r1").unwrap(),
+            groups: groups.iter().map(|g| g.to_string()).collect(),
+            seq: 1,
+            active: None,
+            standby: None,
+            desired_seq: 0,
+            rollout: None,
+            state: AgentState::Idle,
+            latency_p50_us: 0,
+            latency_p99_us: 0,
+            overruns: 0,
+            episodes: 0,
+            successes: 0,
+            collisions: 0,
+            interventions: 0,
+            spool_bytes: 0,
+            spool_episodes: 0,
+            rejected: None,
+            uptime_ms: 0,
+            message: String::new(),
+        }
+    }
+
+    #[test]
+    fn group_names_are_checked() {
+        status(&["canary", "site-a.floor_2"]).validate().unwrap();
+        for bad in ["", "a b", "wave/1", &"x".repeat(MAX_GROUP_LEN + 1)] {
+            let e = status(&[bad]).validate().unwrap_err().to_string();
+            assert!(e.contains("groups"), "{bad:?}: {e}");
+        }
+        let many: Vec<String> = (0..=MAX_ROBOT_GROUPS).map(|i| format!("g{i}")).collect();
+        let refs: Vec<&str> = many.iter().map(String::as_str).collect();
+        assert!(status(&refs).validate().is_err());
+    }
+}
