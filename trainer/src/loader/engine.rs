@@ -22,6 +22,7 @@ use super::batch::Batch;
 use super::config::LoaderConfig;
 use super::error::{LoaderError, Result};
 use super::ledger::{Accepted, Ledger};
+use super::mix::DataMix;
 use super::order::{Catalogue, CatalogueEntry, epoch_order};
 use super::stats::LoaderStats;
 use super::workers::{Announced, Workers};
@@ -123,6 +124,8 @@ pub(crate) struct Engine {
     emitted: u64,
     stats: Arc<Mutex<LoaderStats>>,
     out: mpsc::Sender<Delivery>,
+    /// Weighted groups the epochs sample by (fine-tuning), if any.
+    mix: Option<DataMix>,
 }
 
 impl Engine {
@@ -136,6 +139,7 @@ impl Engine {
         stats: Arc<Mutex<LoaderStats>>,
         out: mpsc::Sender<Delivery>,
         lease_base: u64,
+        mix: Option<DataMix>,
     ) -> Self {
         Self {
             session,
@@ -153,6 +157,7 @@ impl Engine {
             emitted: 0,
             stats,
             out,
+            mix,
         }
     }
 
@@ -700,14 +705,18 @@ impl Engine {
 
     /// The catalogue of eligible workers, as it stands.
     fn current_catalogue(&self) -> Catalogue {
-        Catalogue::new(
+        let catalogue = Catalogue::new(
             self.workers
                 .iter()
                 .filter(|(_, w)| w.live)
                 .flat_map(|(_, w)| w.shards.iter())
                 .map(|(shard, &samples)| CatalogueEntry { shard: shard.clone(), samples })
                 .collect(),
-        )
+        );
+        match &self.mix {
+            Some(mix) => catalogue.mixed(mix),
+            None => catalogue,
+        }
     }
 
     fn try_start(&mut self) {

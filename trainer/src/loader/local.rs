@@ -16,6 +16,7 @@ use super::batch::Batch;
 use super::config::LoaderConfig;
 use super::engine::EpochInfo;
 use super::error::{LoaderError, Result};
+use super::mix::DataMix;
 use super::order::{Catalogue, CatalogueEntry, Slot, epoch_order};
 use super::state::LoaderState;
 use super::stats::{LoaderStats, WaitClock};
@@ -111,6 +112,12 @@ impl LocalLoader {
             stats: LoaderStats::default(),
             clock: WaitClock::default(),
         })
+    }
+
+    /// Samples epochs from `mix`'s weighted groups (fine-tuning); call before the first
+    /// [`LocalLoader::begin`].
+    pub fn set_mix(&mut self, mix: &DataMix) {
+        self.catalogue = self.catalogue.clone().mixed(mix);
     }
 
     /// The shards found.

@@ -10,6 +10,7 @@
 //! |---|---|
 //! | [`config`] | [`LoaderConfig`] |
 //! | [`order`] | [`Catalogue`], the deterministic elastic shuffle |
+//! | [`mix`] | [`DataMix`]: weighted dataset mixtures (fine-tuning) |
 //! | [`ledger`] | the exactly-once window over an epoch |
 //! | [`workers`] | membership, announcements, heartbeats |
 //! | [`engine`] | the task that runs the protocol for [`DistributedLoader`] |
@@ -23,6 +24,7 @@ pub mod engine;
 pub mod error;
 pub mod ledger;
 pub mod local;
+pub mod mix;
 pub mod order;
 pub mod state;
 pub mod stats;
@@ -41,6 +43,7 @@ pub use config::LoaderConfig;
 pub use engine::{EpochInfo, Shape};
 pub use error::{LoaderError, Result};
 pub use local::LocalLoader;
+pub use mix::DataMix;
 pub use order::{Catalogue, CatalogueEntry, epoch_order};
 pub use state::LoaderState;
 pub use stats::LoaderStats;
@@ -80,6 +83,18 @@ impl DistributedLoader {
     /// trainer's sample configuration: shards announced under another are ignored and samples
     /// of another shape dropped.
     pub fn start(session: zenoh::Session, keys: Keys, cfg: LoaderConfig, sample: &SampleConfig) -> Result<Self> {
+        Self::start_mixed(session, keys, cfg, sample, None)
+    }
+
+    /// [`DistributedLoader::start`] with epochs sampled from `mix`'s weighted groups (see
+    /// [`mix`]): fine-tuning on fleet and base episodes.
+    pub fn start_mixed(
+        session: zenoh::Session,
+        keys: Keys,
+        cfg: LoaderConfig,
+        sample: &SampleConfig,
+        mix: Option<DataMix>,
+    ) -> Result<Self> {
         cfg.validate()?;
         let shape = Shape::of(sample)?;
         let stats = Arc::new(Mutex::new(LoaderStats::default()));
@@ -89,7 +104,7 @@ impl DistributedLoader {
         // batches of an old lease): start from a random point of the 63-bit space.
         let lease_base = rand::random::<u64>() >> 2;
         let (state, seed) = (LoaderState::fresh(cfg.seed, 0), cfg.seed);
-        let engine = Engine::new(session, keys, cfg, shape, sample.digest(), stats.clone(), tx, lease_base);
+        let engine = Engine::new(session, keys, cfg, shape, sample.digest(), stats.clone(), tx, lease_base, mix);
         let task = tokio::spawn(engine.run(rx));
         Ok(Self { commands, deliveries, stats, clock: WaitClock::default(), state, seed, running: false, task })
     }
