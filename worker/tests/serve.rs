@@ -155,6 +155,13 @@ impl Worker {
     /// ready line and for its lease and credit subscribers to be reachable.
     async fn start(name: &str, extra: &[&str]) -> Worker {
         let f = fixture();
+        let want: u64 = f.shards.iter().map(|s| u64::from(s.info.samples)).sum();
+        Self::start_in(name, &f.data, &format!("serving 3 shards ({want} samples)"), extra).await
+    }
+
+    /// [`Worker::start`] serving `data`, whose ready line must start with `ready_prefix`.
+    async fn start_in(name: &str, data: &std::path::Path, ready_prefix: &str, extra: &[&str]) -> Worker {
+        let f = fixture();
         let net = ztimeout!(Loopback::start()).unwrap();
         let keys = Keys::new(Deployment::new(format!("serve-{name}-{}", std::process::id())).unwrap());
         let id = WorkerId::new(format!("w-{name}")).unwrap();
@@ -176,7 +183,7 @@ impl Worker {
             }
         }
         let deployment = keys.deployment().as_str().to_owned();
-        let mut args = vec!["serve", "--data", s(&f.data), "--config", s(&f.config), "--id", id.as_str()];
+        let mut args = vec!["serve", "--data", s(data), "--config", s(&f.config), "--id", id.as_str()];
         args.extend_from_slice(&["--threads", "2", "--connect", &net.endpoint, "--listen", "tcp/127.0.0.1:0"]);
         args.extend_from_slice(&["--deployment", &deployment]);
         args.extend_from_slice(extra);
@@ -197,8 +204,7 @@ impl Worker {
         let ready = ready.unwrap_or_else(|| {
             panic!("serve exited before it was ready:\n{}", std::fs::read_to_string(&stderr_file).unwrap())
         });
-        let want: u64 = f.shards.iter().map(|s| u64::from(s.info.samples)).sum();
-        assert_eq!(ready, format!("serving 3 shards ({want} samples) as worker {id}"));
+        assert!(ready.starts_with(ready_prefix) && ready.ends_with(&format!("as worker {id}")), "{ready}");
 
         let lease_pub = ztimeout!(TrafficClass::Control.apply(net.hub.declare_publisher(keys.lease(&id)))).unwrap();
         let credit_pub = ztimeout!(TrafficClass::Control.apply(net.hub.declare_publisher(keys.credit(&id)))).unwrap();
@@ -388,6 +394,40 @@ async fn announces_every_shard_and_serves_a_lease_byte_for_byte() {
     assert_eq!(a.worker, w.id);
     assert!(b.seq > a.seq && b.uptime_ms >= a.uptime_ms, "{a:?} then {b:?}");
     assert!(b.leases.is_empty() && b.queue_depth == 0, "{b:?}");
+}
+
+/// With `--rescan-ms`, an episode copied into the data folder is served without a restart: a new
+/// incarnation announces it and serves its samples (the path ingested fleet episodes take).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rescanning_worker_serves_episodes_that_arrive_later() {
+    let f = fixture();
+    let data = fresh_dir("serve-rescan-data").join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let mut w = Worker::start_in("rescan", &data, "serving 0 shards (0 samples)", &["--rescan-ms", "200"]).await;
+    let first = w.announcement().await;
+    assert!(first.shards.is_empty(), "{first:?}");
+
+    // A recording in progress is not served; the finished file (renamed into place) is.
+    let file = &f.shards[2];
+    let bytes = std::fs::read(&file.path).unwrap();
+    std::fs::write(data.join("fleet-1.mcap.partial"), &bytes[..bytes.len() / 3]).unwrap();
+    std::fs::write(data.join("fleet-1.mcap.tmp"), &bytes).unwrap();
+    std::fs::rename(data.join("fleet-1.mcap.tmp"), data.join("fleet-1.mcap")).unwrap();
+    let next = loop {
+        let a = w.announcement().await;
+        if a.incarnation != first.incarnation {
+            break a;
+        }
+        assert!(a.shards.is_empty());
+    };
+    assert_eq!(next.shards, vec![file.info.clone()], "exactly the new episode");
+    // The new incarnation serves it, byte for byte.
+    let indices: Vec<u32> = (0..4).collect();
+    w.send_credit(None, 100).await;
+    w.send_grant(&w.grant(11, &file.info.shard, indices.clone(), 4, 5)).await;
+    let (b, _) = w.batch().await;
+    assert_eq!(b.samples, expected(file, &indices, 5, 3));
+    assert!(w.stderr().contains("the data directories changed"), "{}", w.stderr());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

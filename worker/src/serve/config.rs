@@ -45,6 +45,9 @@ pub struct ServeFile {
     pub frame_cache_mb: Option<usize>,
     /// Leases held at once, at most.
     pub max_leases: Option<usize>,
+    /// Poll the data directories this often (ms) and serve new or changed episodes without a
+    /// restart; 0 or absent = scan once at start.
+    pub rescan_ms: Option<u64>,
     /// How samples are built; must match the trainer's (the announcement carries its digest).
     pub sample: SampleConfig,
     /// The Zenoh session (mode, endpoints, lease, TLS/ACL file).
@@ -88,6 +91,9 @@ pub struct ServeConfig {
     pub frame_cache_bytes_per_thread: usize,
     /// Leases held at once, at most.
     pub max_leases: usize,
+    /// Poll period of the data directories; `None` scans once. With it, an empty directory is
+    /// served (as no shards) until episodes arrive.
+    pub rescan: Option<Duration>,
     /// How samples are built.
     pub sample: SampleConfig,
     /// The Zenoh session.
@@ -126,6 +132,7 @@ impl ServeConfig {
             threads,
             frame_cache_bytes_per_thread: frame_cache_mb.saturating_mul(1 << 20) / threads.max(1),
             max_leases: args.max_leases.or(file.max_leases).unwrap_or(DEFAULT_MAX_LEASES),
+            rescan: args.rescan_ms.or(file.rescan_ms).filter(|&ms| ms > 0).map(Duration::from_millis),
             sample: file.sample,
             network,
             exit_with_parent: args.exit_with_parent,
@@ -156,6 +163,11 @@ impl ServeConfig {
         // may hold up to 2^18 indices (1 MiB): the cap bounds both.
         if !(1..=256).contains(&self.max_leases) {
             bail!("max_leases is {}, must be 1..=256", self.max_leases);
+        }
+        if let Some(r) = self.rescan
+            && !(100..=86_400_000).contains(&ms(r))
+        {
+            bail!("rescan_ms is {}, must be 0 (off) or 100..=86400000", ms(r));
         }
         self.sample.validate().context("invalid [sample] settings")?;
         // The wire format bounds what a sample may hold; refuse at start what could never be sent.

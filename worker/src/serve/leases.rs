@@ -105,6 +105,19 @@ pub struct Counters {
     pub samples_sent: u64,
 }
 
+impl std::ops::AddAssign for Counters {
+    /// Totals over the worker's serving periods (it restarts serving after a rescan).
+    fn add_assign(&mut self, o: Counters) {
+        self.leases_accepted += o.leases_accepted;
+        self.leases_done += o.leases_done;
+        self.leases_failed += o.leases_failed;
+        self.leases_revoked += o.leases_revoked;
+        self.ignored += o.ignored;
+        self.batches_sent += o.batches_sent;
+        self.samples_sent += o.samples_sent;
+    }
+}
+
 /// One held lease.
 #[derive(Debug)]
 struct Lease {

@@ -29,7 +29,7 @@ use navifleet_protocol::NetworkArgs;
 use tokio::signal::unix::{SignalKind, signal};
 
 use config::ServeConfig;
-use shards::Catalogue;
+use shards::{Catalogue, Fingerprint, HashCache};
 
 /// Flags of `serve`; each overrides the `--config` file's value, which overrides the default.
 #[derive(Debug, Clone, clap::Args)]
@@ -62,6 +62,10 @@ pub struct ServeArgs {
     /// Leases held at once (1..=256); more are refused as retryable. Default 64.
     #[arg(long, value_name = "N", env = "NAVIFLEET_SERVE_MAX_LEASES")]
     pub max_leases: Option<usize>,
+    /// Poll the data directories every MS milliseconds and serve new episodes (e.g. ingested
+    /// fleet episodes) without a restart; 0 = scan once.
+    #[arg(long, value_name = "MS", env = "NAVIFLEET_SERVE_RESCAN_MS")]
+    pub rescan_ms: Option<u64>,
     /// Stop when the process that started this one exits (for supervisors and test harnesses
     /// that may die without a chance to stop their children).
     #[arg(long, env = "NAVIFLEET_SERVE_EXIT_WITH_PARENT")]
@@ -138,23 +142,8 @@ pub fn run(args: &ServeArgs) -> Result<ServeReport> {
 async fn serve(config: ServeConfig, eval: Option<crate::eval::net::EvalService>) -> Result<ServeReport> {
     // Registered before the (possibly long) scan, so a stop request during it is not lost.
     let shutdown = shutdown_signal(config.exit_with_parent)?;
-    let dataset = DatasetConfig {
-        sample: config.sample.clone(),
-        frame_cache_bytes: config.frame_cache_bytes_per_thread,
-        ..DatasetConfig::default()
-    };
-    let (data, threads) = (config.data.clone(), config.threads);
-    let catalogue = tokio::task::spawn_blocking(move || Catalogue::scan(&data, dataset, threads))
-        .await
-        .context("scanning the data directories")??;
-    tracing::info!(
-        shards = catalogue.shards.len(),
-        samples = catalogue.samples(),
-        skipped = catalogue.skipped,
-        "indexed {}",
-        config.data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
-    );
-    let shards = catalogue.shards.len();
+    tokio::pin!(shutdown);
+    let (mut fingerprint, (mut catalogue, mut cache)) = scan(&config, HashCache::default()).await?;
     let session = navifleet_protocol::open_session(&config.network).await.context("opening the Zenoh session")?;
     let evaluator = eval.map(|svc| {
         let (session, keys, id) = (session.clone(), config.keys.clone(), config.id.clone());
@@ -164,11 +153,98 @@ async fn serve(config: ServeConfig, eval: Option<crate::eval::net::EvalService>)
             }
         })
     });
-    let served = net::serve(&config, catalogue, session, shutdown).await?;
+    let mut total: Option<net::Served> = None;
+    let result = loop {
+        let shards = catalogue.shards.len();
+        let stop = async {
+            tokio::select! {
+                why = &mut shutdown => why,
+                () = changed(&config, &fingerprint) => net::RESCAN,
+            }
+        };
+        let served = match net::serve(&config, catalogue, &session, stop).await {
+            Ok(s) => s,
+            Err(e) => break Err(e),
+        };
+        let why = served.why;
+        total = Some(match total.take() {
+            None => served,
+            Some(mut t) => {
+                t.counters += served.counters;
+                t.malformed += served.malformed;
+                t.uptime += served.uptime;
+                t.why = served.why;
+                t
+            }
+        });
+        if why != net::RESCAN {
+            break Ok(shards);
+        }
+        match scan(&config, cache).await {
+            Ok((f, (c, back))) => {
+                (fingerprint, catalogue, cache) = (f, c, back);
+            }
+            Err(e) => break Err(e),
+        }
+    };
     if let Some(task) = evaluator {
         task.abort();
     }
+    if let Err(e) = session.close().await {
+        tracing::warn!("closing the session: {e}");
+    }
+    let shards = result?;
+    let served = total.ok_or_else(|| anyhow::anyhow!("the worker never served"))?;
     Ok(ServeReport { id: config.id.to_string(), shards, served })
+}
+
+/// Lists and indexes the data directories on a blocking thread: the fingerprint taken before the
+/// scan (so a file that lands during it is noticed by the next poll), the catalogue, and the
+/// hash cache back.
+async fn scan(config: &ServeConfig, mut cache: HashCache) -> Result<(Fingerprint, (Catalogue, HashCache))> {
+    let dataset = DatasetConfig {
+        sample: config.sample.clone(),
+        frame_cache_bytes: config.frame_cache_bytes_per_thread,
+        ..DatasetConfig::default()
+    };
+    let (data, threads, allow_empty) = (config.data.clone(), config.threads, config.rescan.is_some());
+    let (fingerprint, catalogue) = tokio::task::spawn_blocking(move || -> Result<_> {
+        let fingerprint = Fingerprint::of(&data)?;
+        let catalogue = Catalogue::scan_cached(&data, dataset, threads, allow_empty, &mut cache)?;
+        Ok((fingerprint, (catalogue, cache)))
+    })
+    .await
+    .context("scanning the data directories")??;
+    let c = &catalogue.0;
+    tracing::info!(
+        shards = c.shards.len(),
+        samples = c.samples(),
+        skipped = c.skipped,
+        "indexed {}",
+        config.data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+    );
+    Ok((fingerprint, catalogue))
+}
+
+/// Resolves once the data directories no longer match `seen` (polled every `config.rescan`);
+/// never without rescanning. A listing error is logged and polled again.
+async fn changed(config: &ServeConfig, seen: &Fingerprint) {
+    let Some(period) = config.rescan else { return std::future::pending().await };
+    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + period, period);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let data = config.data.clone();
+        match tokio::task::spawn_blocking(move || Fingerprint::of(&data)).await {
+            Ok(Ok(now)) if now != *seen => {
+                tracing::info!("the data directories changed: scanning them again");
+                return;
+            }
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => tracing::warn!("polling the data directories: {e:#}"),
+            Err(e) => tracing::warn!("polling the data directories: {e}"),
+        }
+    }
 }
 
 /// Resolves on the first SIGINT or SIGTERM, naming it, or (with `watch_parent`) when the parent

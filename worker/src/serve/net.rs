@@ -36,18 +36,28 @@ pub struct Served {
     pub malformed: u64,
     /// How long the worker served.
     pub uptime: Duration,
+    /// Why serving stopped (a signal, the session closing, or [`RESCAN`]).
+    pub why: &'static str,
 }
+
+/// The stop reason [`serve`] is given when the data directories changed: the caller scans them
+/// again and serves the new catalogue on the same session.
+pub const RESCAN: &str = "the data directories changed";
 
 fn zenoh_err(op: &'static str) -> impl Fn(zenoh::Error) -> anyhow::Error {
     move |e| anyhow!("zenoh: {op}: {e}")
 }
 
 /// Serves `catalogue` on `session` until `shutdown` resolves, then withdraws the liveliness
-/// token, closes the session and stops the builders before returning.
+/// token and stops the builders before returning; the caller closes the session.
+///
+/// Every call is a new incarnation: after a rescan the trainer sees the worker leave and come
+/// back with the new shard set, voids the old incarnation's leases and leases again (the same
+/// path as a restarted worker, so no sample is lost or counted twice).
 pub async fn serve(
     cfg: &ServeConfig,
     catalogue: Catalogue,
-    session: Session,
+    session: &Session,
     shutdown: impl Future<Output = &'static str>,
 ) -> Result<Served> {
     let started = Instant::now();
@@ -147,12 +157,9 @@ pub async fn serve(
     }
     let _ = stop_tx.send(true);
     let _ = sender.await;
-    if let Err(e) = session.close().await {
-        tracing::warn!("closing the session: {e}");
-    }
     let counters = shared.read(LeaseTable::counters);
     tokio::task::spawn_blocking(move || pool.join()).await.map_err(|e| anyhow!("joining the builders: {e}"))?;
-    Ok(Served { counters, malformed: driver.malformed, uptime: started.elapsed() })
+    Ok(Served { counters, malformed: driver.malformed, uptime: started.elapsed(), why })
 }
 
 /// The line tests and operators wait for: the worker is announced and listening for leases.
