@@ -344,6 +344,42 @@ impl TopoNavigator {
         self.prior
     }
 
+    /// Swaps in another policy between two control steps, keeping the context queue, the
+    /// localisation and the goal state, so a robot that changes checkpoints mid-route (a fleet
+    /// agent's hot swap) does not restart localisation at node 0. The new policy must take the
+    /// same inputs (image size, frame count) and have the configured waypoint; the prior is
+    /// re-resolved (`cfg.prior`, else the new checkpoint's). On error nothing changes.
+    pub fn replace_policy(&mut self, policy: Policy) -> Result<()> {
+        let (old, new) = (self.policy.config(), policy.config());
+        if old.image_size != new.image_size || old.num_frames() != new.num_frames() {
+            return Err(PolicyError::config(
+                "policy",
+                format!(
+                    "takes {:?} images × {} frames, the running one {:?} × {}",
+                    new.image_size,
+                    new.num_frames(),
+                    old.image_size,
+                    old.num_frames()
+                ),
+            ));
+        }
+        if self.cfg.waypoint_index >= new.len_traj_pred {
+            return Err(PolicyError::config(
+                "navigator.waypoint_index",
+                format!("must be below the checkpoint's len_traj_pred {}", new.len_traj_pred),
+            ));
+        }
+        let prior = self.cfg.prior.unwrap_or(new.prior.kind);
+        if prior == PriorKind::Cvae && new.method == Method::Bridge && policy.cvae().is_none() {
+            return Err(PolicyError::Unsupported(
+                "the cvae prior was asked for, but this checkpoint has no CVAE".into(),
+            ));
+        }
+        self.policy = policy;
+        self.prior = prior;
+        Ok(())
+    }
+
     /// One control step with the newest camera frame (model-sized RGB8 HWC). `rng` drives the
     /// prior and the sampler's churn noise; a seeded rng makes the whole loop reproducible.
     pub fn step(&mut self, frame_hwc: &[u8], rng: &mut impl Rng) -> Result<NavStep> {
@@ -640,6 +676,34 @@ mod tests {
             |v: &[NavStep]| v.iter().map(|s| (s.command, s.closest_node, s.samples.clone())).collect::<Vec<_>>();
         assert_eq!(strip(&a), strip(&run(7)));
         assert_ne!(strip(&a), strip(&run(8)));
+    }
+
+    #[test]
+    fn replacing_the_policy_keeps_context_and_localisation() {
+        let policy = small_policy();
+        let [w, h] = policy.config().image_size;
+        let map: Vec<Vec<u8>> = (0..20).map(|i| image(i, [h, w])).collect();
+        let refs: Vec<&[u8]> = map.iter().map(Vec::as_slice).collect();
+        let cfg = NavigatorConfig { num_samples: 1, steps: 1, ..NavigatorConfig::default() };
+        let mut rng = StdRng::seed_from_u64(3);
+        let mut nav = TopoNavigator::new(policy.clone(), &refs, cfg.clone()).unwrap();
+        for i in 0..2 {
+            nav.step(&image(60 + i, [h, w]), &mut rng).unwrap();
+        }
+        let (closest, frames) = (nav.closest_node(), nav.context.clone());
+        // Another network of the same shape (fresh random weights) takes over mid-route.
+        let other = small_policy();
+        nav.replace_policy(other.clone()).unwrap();
+        assert_eq!((nav.closest_node(), &nav.context), (closest, &frames));
+        assert!(nav.step(&image(62, [h, w]), &mut rng).unwrap().inferred);
+        // A policy with other inputs is refused and the running one stays.
+        let mut wide = PolicyConfig::small();
+        wide.context_size += 1;
+        let model = wide.init_model(&Device::flex()).unwrap();
+        let bigger = Policy::new(wide, model, None).unwrap();
+        let e = nav.replace_policy(bigger).unwrap_err().to_string();
+        assert!(e.contains("frames"), "{e}");
+        assert_eq!(nav.policy.config().context_size, other.config().context_size);
     }
 
     #[test]

@@ -2,8 +2,8 @@
 //!
 //! The table is a macro invocation so that [`Kind`], the [`Message`] impls and [`AnyMessage`]
 //! are generated from the same lines and cannot disagree. Codes are grouped by plane
-//! (0x01xx data, 0x02xx eval, 0x03xx checkpoints, 0x04xx fleet); a code is never reused once
-//! released: retire it and take a new one.
+//! (0x01xx data, 0x02xx eval, 0x03xx checkpoints, 0x04xx fleet, 0x05xx rollout administration);
+//! a code is never reused once released: retire it and take a new one.
 
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -158,6 +158,10 @@ kinds! {
     EpisodeChunk = 0x0404, Bulk;
     /// An episode was durably ingested.
     EpisodeAck = 0x0405, Control;
+    /// An operator's request to the rollout daemon (query payload on `rollout/admin`).
+    RolloutRequest = 0x0501, Control;
+    /// The rollout daemon's answer (views of rollouts and the fleet).
+    RolloutReply = 0x0502, Document;
 }
 
 #[cfg(test)]

@@ -14,6 +14,7 @@
 //! | [`network`] | [`NetworkConfig`] → `zenoh::Config` ([`zenoh_config`]), [`open_session`], defaults |
 //! | [`args`] | [`NetworkArgs`]: the clap flags every binary flattens |
 //! | [`traffic`] | [`TrafficClass`] → Zenoh priority / congestion control |
+//! | [`desired`] | per-robot desired state with history: [`DesiredPublisher`] (controller), [`watch_desired`] (agent) |
 //! | [`transfer`] | checkpoint transfer: [`TrainerKey`]/[`TrustedKeys`] signing, [`CheckpointStore`], [`CheckpointServer`], [`CheckpointFetcher`] |
 //! | [`error`] | [`Error`], [`Result`] |
 //! | `testkit` | (feature `testkit`) loopback sessions, `ztimeout!` |
@@ -42,6 +43,7 @@
 #![deny(missing_docs)]
 
 pub mod args;
+pub mod desired;
 pub mod envelope;
 pub mod error;
 pub mod ids;
@@ -55,6 +57,7 @@ pub mod traffic;
 pub mod transfer;
 
 pub use args::NetworkArgs;
+pub use desired::{DesiredPublisher, DesiredWatcher, watch_desired};
 pub use envelope::{HEADER_LEN, Header, MAGIC, PROTOCOL_VERSION, decode, encode, peek_header, peek_kind};
 pub use error::{Error, Result};
 pub use ids::{CheckpointId, Deployment, EpisodeId, RobotId, RolloutId, ShardId, WorkerId};

@@ -130,3 +130,43 @@ async fn late_joiner_gets_latest_checkpoint_from_history() {
     let got: CheckpointAnnouncement = decode(&sample.payload().to_bytes()).unwrap();
     assert_eq!(got, announce(2), "the cache keeps only the newest");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rebooted_robot_learns_its_newest_desired_state_and_drops_foreign_ones() {
+    let net = ztimeout!(Loopback::start()).unwrap();
+    let keys = keys();
+    let robot = RobotId::new("robot-7").unwrap();
+    let publisher = ztimeout!(DesiredPublisher::declare(&net.hub, &keys, &robot)).unwrap();
+    let desired = |seq| FleetDesired {
+        robot: robot.clone(),
+        seq,
+        checkpoint: CheckpointId::from_sha256(&[seq as u8; 32]),
+        rollout: RolloutId::new("r1").unwrap(),
+        stage: RolloutStage::Canary,
+        swap: SwapPolicy::BetweenEpisodes,
+    };
+    for seq in [1, 2] {
+        ztimeout!(publisher.put(&desired(seq))).unwrap();
+    }
+    let other = FleetDesired { robot: RobotId::new("robot-8").unwrap(), ..desired(3) };
+    assert!(ztimeout!(publisher.put(&other)).is_err(), "a publisher only speaks for its robot");
+
+    // The robot (re)boots after both were published: it gets the newest from the cache.
+    let agent = ztimeout!(net.join()).unwrap();
+    let mut watcher = ztimeout!(watch_desired(&agent, &keys, &robot)).unwrap();
+    assert_eq!(ztimeout!(watcher.next()).unwrap(), desired(2));
+    // Live updates follow; a sample addressed to another robot on this key is dropped. (The
+    // history came by query: wait until the live subscription has reached the hub too.)
+    let stray = ztimeout!(net.hub.declare_publisher(keys.desired(&robot))).unwrap();
+    ztimeout!(wait_matching(&stray));
+    ztimeout!(stray.put(encode(&other).unwrap())).unwrap();
+    ztimeout!(async {
+        while watcher.malformed() == 0 {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    });
+    ztimeout!(publisher.put(&desired(4))).unwrap();
+    assert_eq!(ztimeout!(watcher.next()).unwrap(), desired(4));
+    assert_eq!(watcher.malformed(), 1);
+    assert!(watcher.try_next().is_none(), "the stray sample was not delivered");
+}

@@ -6,9 +6,11 @@
 //! so the three can never drift apart. Variable segments are validated ids
 //! ([`crate::ids`]) or canonical decimal numbers, so a built key never contains `*`, `$`, `#` or `?`.
 //!
-//! The families, grouped by plane, are in [`train`] (membership, the data plane, evaluation) and
-//! [`distribution`] (checkpoints and the fleet); the table is [`FAMILIES`].
+//! The families, grouped by plane, are in [`train`] (membership, the data plane, evaluation),
+//! [`distribution`] (checkpoints and the fleet) and [`admin`] (the operator's rollout endpoint);
+//! the table is [`FAMILIES`].
 
+pub mod admin;
 pub mod distribution;
 pub mod train;
 
@@ -48,6 +50,7 @@ pub const FAMILIES: &[Family] = &[
     distribution::EPISODE_OFFER,
     distribution::EPISODE_CHUNK,
     distribution::EPISODE_ACK,
+    admin::ROLLOUT_ADMIN,
 ];
 
 fn is_var(segment: &str) -> bool {

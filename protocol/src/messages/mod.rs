@@ -1,6 +1,6 @@
-//! Message types, one file per plane. Plain serde structs: every field carries a doc comment
-//! saying why it exists; invariants beyond the serde shape are in each type's
-//! [`Validate`](crate::Validate) impl, which runs on both encode and decode.
+//! Message types, one file per plane (and one for rollout administration). Plain serde structs:
+//! every field carries a doc comment saying why it exists; invariants beyond the serde shape are
+//! in each type's [`Validate`](crate::Validate) impl, which runs on both encode and decode.
 //!
 //! Conventions: times are milliseconds (`_ms`, unix epoch where absolute, durations otherwise);
 //! sizes are bytes; hashes are raw sha256 (`[u8; 32]`) on the wire and hex only in ids and keys.
@@ -9,12 +9,16 @@ pub mod checkpoint;
 pub mod data;
 pub mod eval;
 pub mod fleet;
+pub mod rollout;
+pub mod rollout_reply;
 pub mod sample;
 
 pub use checkpoint::*;
 pub use data::*;
 pub use eval::*;
 pub use fleet::*;
+pub use rollout::*;
+pub use rollout_reply::*;
 pub use sample::*;
 
 use serde::{Deserialize, Serialize};

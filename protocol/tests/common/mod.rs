@@ -329,9 +329,210 @@ fn fleet_messages() -> impl Strategy<Value = AnyMessage> {
     ]
 }
 
+fn group() -> impl Strategy<Value = String> {
+    "[A-Za-z0-9_.-]{1,16}"
+}
+
+fn gate() -> impl Strategy<Value = Gate> {
+    let metric = prop::sample::select(GateMetric::ALL.to_vec());
+    let op = prop_oneof![Just(GateOp::AtLeast), Just(GateOp::AtMost), Just(GateOp::Above), Just(GateOp::Below)];
+    vec((metric, op, -1.0e3f64..1.0e3), 0..4).prop_map(|c| Gate {
+        conditions: c.into_iter().map(|(metric, op, threshold)| GateCondition { metric, op, threshold }).collect(),
+    })
+}
+
+fn checkpoint_ref() -> impl Strategy<Value = CheckpointRef> {
+    prop_oneof![Just(CheckpointRef::Latest), "[0-9a-f]{1,64}".prop_map(CheckpointRef::Prefix)]
+}
+
+fn pin_target() -> impl Strategy<Value = PinTarget> {
+    prop_oneof![id().prop_map(PinTarget::Robot), group().prop_map(PinTarget::Group), group().prop_map(PinTarget::Name)]
+}
+
+fn rollout_stage() -> impl Strategy<Value = RolloutStage> {
+    prop_oneof![
+        Just(RolloutStage::Canary),
+        any::<u32>().prop_map(RolloutStage::Wave),
+        Just(RolloutStage::Full),
+        Just(RolloutStage::Rollback)
+    ]
+}
+
+fn agent_state() -> impl Strategy<Value = AgentState> {
+    prop_oneof![
+        Just(AgentState::Idle),
+        Just(AgentState::Fetching),
+        Just(AgentState::Verifying),
+        Just(AgentState::Running),
+        Just(AgentState::Degraded),
+        Just(AgentState::Failed)
+    ]
+}
+
+fn rollout_view() -> impl Strategy<Value = RolloutView> {
+    let stage_state = prop_oneof![
+        Just(StageState::Pending),
+        Just(StageState::Active),
+        Just(StageState::Promoted),
+        Just(StageState::RolledBack)
+    ];
+    let stage = (
+        rollout_stage(),
+        0u8..=100,
+        vec(id(), 0..3),
+        stage_state,
+        any::<u32>(),
+        any::<u64>(),
+        proptest::option::of(any::<u64>()),
+    )
+        .prop_map(|(stage, percent, robots, state, ready, episodes, started_at_ms)| StageView {
+            stage,
+            percent,
+            robots,
+            state,
+            ready,
+            episodes,
+            started_at_ms,
+        });
+    let phase = prop_oneof![
+        Just(RolloutPhase::Running),
+        Just(RolloutPhase::Paused),
+        Just(RolloutPhase::Completed),
+        Just(RolloutPhase::RolledBack)
+    ];
+    let eval = prop_oneof![
+        summary().prop_map(EvalStatus::Known),
+        Just(EvalStatus::Running),
+        text().prop_map(EvalStatus::Failed)
+    ];
+    let event = (any::<u64>(), text()).prop_map(|(at_ms, text)| TimelineEvent { at_ms, text });
+    (
+        (id(), group(), ckpt(), proptest::option::of(ckpt()), phase, proptest::option::of(rollout_stage())),
+        (vec(stage, 0..3), gate(), any::<u64>(), any::<u64>(), eval, vec(event, 0..3)),
+        (any::<u64>(), proptest::option::of(any::<u64>()), proptest::option::of(-1.0e3f64..1.0e3)),
+    )
+        .prop_map(
+            |(
+                (id, group, checkpoint, stable, phase, current),
+                (stages, gate, min_episodes, episodes, eval, timeline),
+                (started_at_ms, ended_at_ms, value),
+            )| {
+                let gate_values = gate
+                    .conditions
+                    .iter()
+                    .map(|&condition| GateValue { condition, health: value, eval: value.map(|v| v / 2.0) })
+                    .collect();
+                RolloutView {
+                    id,
+                    group,
+                    checkpoint,
+                    stable,
+                    phase,
+                    current,
+                    stages,
+                    gate,
+                    min_episodes,
+                    gate_values,
+                    episodes,
+                    eval,
+                    timeline,
+                    started_at_ms,
+                    ended_at_ms,
+                }
+            },
+        )
+}
+
+fn robot_view() -> impl Strategy<Value = RobotView> {
+    (
+        (id(), any::<bool>(), vec(group(), 0..3), proptest::option::of(ckpt()), proptest::option::of(ckpt())),
+        (proptest::option::of(agent_state()), any::<u32>(), any::<u32>(), any::<u64>(), any::<u64>(), any::<u64>()),
+        (any::<u32>(), any::<u64>(), proptest::option::of(any::<u64>()), proptest::option::of(rollout_stage())),
+        (proptest::option::of(id()), any::<bool>(), text()),
+    )
+        .prop_map(|((robot, online, groups, active, standby), s, c, (desired_rollout, pinned, message))| {
+            RobotView {
+                robot,
+                online,
+                groups,
+                desired: active.clone(),
+                active,
+                standby,
+                state: s.0,
+                latency_p50_us: s.1,
+                latency_p99_us: s.2,
+                episodes: s.3,
+                successes: s.4,
+                collisions: s.5,
+                spool_episodes: c.0,
+                spool_bytes: c.1,
+                last_seen_ms: c.2,
+                desired_stage: c.3,
+                desired_rollout,
+                pinned,
+                message,
+            }
+        })
+}
+
+fn rollout_messages() -> impl Strategy<Value = AnyMessage> {
+    let waves = proptest::option::of(proptest::sample::subsequence((1u8..=100).collect::<Vec<_>>(), 0..5));
+    let spec = (
+        checkpoint_ref(),
+        group(),
+        proptest::option::of(0u32..100),
+        waves,
+        proptest::option::of(gate()),
+        proptest::option::of(any::<u64>()),
+    )
+        .prop_map(|(checkpoint, group, canary, waves, gate, min_episodes)| RolloutSpec {
+            checkpoint,
+            group,
+            canary,
+            waves,
+            gate,
+            min_episodes,
+        });
+    let rid = || proptest::option::of(id::<RolloutId>());
+    let command = prop_oneof![
+        spec.prop_map(RolloutCommand::Start),
+        rid().prop_map(|rollout| RolloutCommand::Status { rollout }),
+        rid().prop_map(|rollout| RolloutCommand::Pause { rollout }),
+        rid().prop_map(|rollout| RolloutCommand::Resume { rollout }),
+        rid().prop_map(|rollout| RolloutCommand::Abort { rollout }),
+        rid().prop_map(|rollout| RolloutCommand::Rollback { rollout }),
+        (pin_target(), checkpoint_ref()).prop_map(|(target, checkpoint)| RolloutCommand::Pin { target, checkpoint }),
+        pin_target().prop_map(|target| RolloutCommand::Unpin { target }),
+        Just(RolloutCommand::Fleet),
+    ];
+    let pin = || {
+        (prop_oneof![id().prop_map(PinTarget::Robot), group().prop_map(PinTarget::Group)], ckpt())
+            .prop_map(|(target, checkpoint)| PinView { target, checkpoint })
+    };
+    let kind = prop_oneof![
+        Just(AdminErrorKind::BadRequest),
+        Just(AdminErrorKind::NotFound),
+        Just(AdminErrorKind::Conflict),
+        Just(AdminErrorKind::Busy),
+        Just(AdminErrorKind::Internal)
+    ];
+    let reply = prop_oneof![
+        vec(rollout_view(), 0..2).prop_map(|v| RolloutReply::Ok(RolloutOutcome::Rollouts(v))),
+        (vec(robot_view(), 0..3), vec(pin(), 0..2))
+            .prop_map(|(robots, pins)| RolloutReply::Ok(RolloutOutcome::Fleet { robots, pins })),
+        (pin(), vec(id(), 0..3)).prop_map(|(pin, robots)| RolloutReply::Ok(RolloutOutcome::Pinned { pin, robots })),
+        (pin(), vec(id(), 0..3)).prop_map(|(pin, robots)| RolloutReply::Ok(RolloutOutcome::Unpinned { pin, robots })),
+        (kind, text()).prop_map(|(kind, message)| RolloutReply::Failed { kind, message }),
+    ];
+    prop_oneof![
+        command.prop_map(|command| AnyMessage::RolloutRequest(RolloutRequest { command })),
+        reply.prop_map(AnyMessage::RolloutReply),
+    ]
+}
+
 /// Any valid message of any kind.
 pub fn any_message() -> impl Strategy<Value = AnyMessage> {
-    prop_oneof![data_messages(), eval_messages(), checkpoint_messages(), fleet_messages()]
+    prop_oneof![data_messages(), eval_messages(), checkpoint_messages(), fleet_messages(), rollout_messages()]
 }
 
 /// One valid message per kind, deterministic (seeds for the mutation fuzzer and the corpus).
