@@ -34,6 +34,7 @@ pub fn binary(name: &str) -> PathBuf {
         let status = Command::new(cargo)
             .args(["build", "--quiet", "--profile", &profile, "-p", "navifleet-worker", "--bin", "navifleet-worker"])
             .args(["-p", "navifleet-trainer", "--bin", "navifleet-trainer"])
+            .args(["-p", "navifleet-agent", "--bin", "navifleet-agent"])
             .current_dir(env!("CARGO_MANIFEST_DIR"))
             .status()
             .expect("run cargo build");

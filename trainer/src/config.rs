@@ -41,6 +41,10 @@ pub struct TrainerConfig {
     pub checkpoint: CheckpointConfig,
     /// Periodic evaluation on workers.
     pub eval: EvalConfig,
+    /// Fleet episodes: where ingest stores them, how fine-tuning mixes and selects them.
+    pub fleet: FleetConfig,
+    /// Staged rollouts to robot groups: defaults of `rollout start`, stage timeout, state file.
+    pub rollout: crate::rollout::RolloutConfig,
     /// The Zenoh session (defaults: the hub role, listening on the well-known loopback port).
     pub network: Option<NetworkConfig>,
 }
@@ -238,6 +242,46 @@ impl Default for CheckpointConfig {
     }
 }
 
+/// Which fleet episodes fine-tuning trains on (any that matches one of the rules).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FleetSelect {
+    /// Episodes that reached their goal.
+    Success,
+    /// Episodes in which an operator (or the simulator's expert) took over at least once: the
+    /// corrective (HG-DAgger style) data.
+    Intervention,
+    /// Every ingested episode.
+    All,
+}
+
+/// `[fleet]`: episodes recorded by robots.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FleetConfig {
+    /// Where ingested fleet episodes are stored (`<dir>/<robot>/<episode>.mcap`). A worker
+    /// serving this folder with `--rescan-ms` makes new episodes trainable without a restart.
+    pub episodes_dir: PathBuf,
+    /// Largest fleet episode ingest accepts, MiB.
+    pub max_episode_mb: u64,
+    /// Fine-tuning mix over the groups `fleet` (selected fleet episodes) and `base` (everything
+    /// else the run's data source serves), e.g. `fleet=0.3,base=0.7`.
+    pub mix: String,
+    /// Which fleet episodes fine-tuning trains on.
+    pub select: Vec<FleetSelect>,
+}
+
+impl Default for FleetConfig {
+    fn default() -> Self {
+        Self {
+            episodes_dir: PathBuf::from("runs/fleet-episodes"),
+            max_episode_mb: 1024,
+            mix: "fleet=0.3,base=0.7".into(),
+            select: vec![FleetSelect::Success, FleetSelect::Intervention],
+        }
+    }
+}
+
 /// `[eval]`: what an evaluation runs (the paper's Table 1/3 protocol on the built-in simulator).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -317,6 +361,8 @@ impl TrainerConfig {
         cfg.data.local.iter_mut().for_each(rebase);
         cfg.eval.sim_config.iter_mut().for_each(rebase);
         cfg.model.config_file.iter_mut().for_each(rebase);
+        rebase(&mut cfg.fleet.episodes_dir);
+        cfg.rollout.state_file.iter_mut().for_each(rebase);
         Ok(cfg)
     }
 
@@ -414,6 +460,18 @@ impl TrainerConfig {
         }
         if e.num_samples == 0 || e.max_steps == 0 {
             bail!("eval.num_samples and eval.max_steps must be at least 1");
+        }
+        self.rollout.validate()?;
+        let f = &self.fleet;
+        let mix = crate::loader::DataMix::parse(&f.mix).map_err(|e| anyhow::anyhow!("fleet.mix: {e}"))?;
+        if let Some(other) = mix.names().iter().find(|n| !["fleet", "base"].contains(&n.as_str())) {
+            bail!("fleet.mix names group `{other}`; the groups are `fleet` and `base`");
+        }
+        if f.select.is_empty() {
+            bail!("fleet.select is empty: no fleet episode would ever be trained on");
+        }
+        if f.max_episode_mb == 0 || f.max_episode_mb > 64 * 1024 {
+            bail!("fleet.max_episode_mb is {}, must be 1..=65536", f.max_episode_mb);
         }
         Ok(())
     }

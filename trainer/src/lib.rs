@@ -9,12 +9,17 @@
 //! | [`publish`] | signed checkpoints into the store, announced on `ckpt/latest`, pruned |
 //! | [`offline`] | action MSE against expert actions on held-out episodes (Table 2) |
 //! | [`eval`] | evaluation plans and the scheduler that runs them on workers |
+//! | [`finetune`] | fine-tuning on fleet episodes: the starting checkpoint, the frozen episode selection, the fleet/base mix |
+//! | [`rollout`] | staged, quality-gated rollouts to robot groups: the controller, its daemon driver, the admin client |
 #![deny(missing_docs)]
 
 pub mod config;
 pub mod eval;
+pub mod finetune;
+pub mod ingest;
 pub mod loader;
 pub mod offline;
 pub mod publish;
 pub mod report;
+pub mod rollout;
 pub mod train;

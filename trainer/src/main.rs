@@ -8,6 +8,10 @@
 //! | `commands::eval` | an on-demand evaluation of a stored checkpoint on the deployment's workers |
 //! | `commands::checkpoints` | the checkpoint store as a table |
 //! | `commands::action_mse` | action MSE vs the expert on held-out episodes for several k (Table 2) |
+//! | `commands::finetune` | fine-tuning a checkpoint on fleet episodes mixed with the base data |
+//! | `commands::serve` | the control-plane daemon: checkpoint store served, rollout controller, admin queryable |
+//! | `commands::rollout` | the operator's rollout commands (start, status, pause, resume, abort, rollback, pin, unpin) |
+//! | `commands::fleet` | the fleet table as the rollout daemon sees it |
 //! | `host` | the training loop's hooks: metrics, charts, state, publishing, periodic evaluation |
 //! | `evaluate` | one evaluation end to end: schedule, gather, report, record in the manifest |
 //!
@@ -51,6 +55,14 @@ enum Command {
     Checkpoints(commands::checkpoints::CheckpointsArgs),
     /// Action MSE against expert actions on held-out episodes for several k (Table 2).
     ActionMse(commands::action_mse::ActionMseArgs),
+    /// Fine-tune a checkpoint on a weighted mix of fleet episodes and the base data.
+    Finetune(Box<commands::finetune::FinetuneArgs>),
+    /// The deployment's control-plane daemon: serves checkpoints, runs staged rollouts.
+    Serve(Box<commands::serve::ServeArgs>),
+    /// Staged rollouts (talks to `serve`): start, status, pause, resume, abort, rollback, pin, unpin.
+    Rollout(commands::rollout::RolloutArgs),
+    /// The fleet as the rollout daemon sees it.
+    Fleet(commands::fleet::FleetArgs),
 }
 
 fn init_logging(level: Option<&str>) -> anyhow::Result<()> {
@@ -94,6 +106,10 @@ fn main() -> ExitCode {
         Command::Eval(a) => commands::eval::run(a),
         Command::Checkpoints(a) => commands::checkpoints::run(a),
         Command::ActionMse(a) => commands::action_mse::run(a),
+        Command::Finetune(a) => commands::finetune::run(a),
+        Command::Serve(a) => commands::serve::run(a),
+        Command::Rollout(a) => commands::rollout::run(a),
+        Command::Fleet(a) => commands::fleet::run(a),
     };
     match out {
         Ok(text) => {

@@ -92,8 +92,16 @@ impl Publisher {
         self.announce(&manifest, None)?;
         let mut keep = self.pinned.clone();
         keep.insert(c.id.clone());
-        for gone in self.store.prune(self.keep_last, &keep)? {
-            tracing::info!(id = %gone, "pruned checkpoint");
+        // What robots run or may roll back to (written by the rollout daemon, possibly another
+        // process) is never pruned; when that set cannot be read, nothing is.
+        match crate::rollout::deployed::load(self.store.root()) {
+            Ok(deployed) => {
+                keep.extend(deployed);
+                for gone in self.store.prune(self.keep_last, &keep)? {
+                    tracing::info!(id = %gone, "pruned checkpoint");
+                }
+            }
+            Err(e) => tracing::warn!("not pruning checkpoints: the deployed set is unreadable: {e}"),
         }
         Ok(manifest)
     }

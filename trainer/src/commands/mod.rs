@@ -3,7 +3,11 @@
 pub mod action_mse;
 pub mod checkpoints;
 pub mod eval;
+pub mod finetune;
+pub mod fleet;
 pub mod keygen;
+pub mod rollout;
+pub mod serve;
 pub mod train;
 
 use std::path::PathBuf;

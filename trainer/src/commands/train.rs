@@ -15,7 +15,7 @@ use navifleet_policy::device::DeviceSpec;
 use navifleet_protocol::transfer::{CheckpointServer, CheckpointStore};
 use navifleet_protocol::{CheckpointId, NetworkArgs, Role};
 use navifleet_trainer::config::{DataSource, TrainerConfig};
-use navifleet_trainer::loader::{DistributedLoader, LocalLoader};
+use navifleet_trainer::loader::{DataMix, DistributedLoader, LocalLoader};
 use navifleet_trainer::publish::Publisher;
 use navifleet_trainer::train::state::StateDir;
 use navifleet_trainer::train::{BatchSource, RunEnd, Trainer};
@@ -94,6 +94,23 @@ pub fn resolve(args: &TrainArgs) -> Result<TrainerConfig> {
 /// Runs (or resumes) the training run.
 pub fn run(args: &TrainArgs) -> Result<String> {
     let cfg = resolve(args)?;
+    execute(cfg, args, None)
+}
+
+/// What makes a run a fine-tune (see `commands::finetune`).
+pub struct FinetunePlan {
+    /// The starting checkpoint's blob, for a fresh run (a resumed one has its own state).
+    pub blob: Option<Vec<u8>>,
+    /// Its id: the parent of the run's first checkpoint.
+    pub parent: CheckpointId,
+    /// Fleet and base groups, weighted.
+    pub mix: DataMix,
+    /// The fleet episodes folder (read directly when training from local files).
+    pub fleet_dir: PathBuf,
+}
+
+/// Runs (or resumes) a run of `cfg`, a fine-tune when `finetune` is given.
+pub fn execute(cfg: TrainerConfig, args: &TrainArgs, finetune: Option<FinetunePlan>) -> Result<String> {
     let run_dir = cfg.run_dir();
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let state = StateDir::open(&run_dir)?;
@@ -112,6 +129,12 @@ pub fn run(args: &TrainArgs) -> Result<String> {
         Some(s) => Trainer::resume(cfg.clone(), device, s)?,
         None => Trainer::new(cfg.clone(), device)?,
     };
+    if snapshot.is_none()
+        && let Some(FinetunePlan { blob: Some(blob), parent, .. }) = &finetune
+    {
+        trainer.init_from_blob(blob, parent.as_str())?;
+        tracing::info!(parent = %parent, "fine-tuning from the checkpoint's weights");
+    }
     let resume_step = snapshot.as_ref().map(|s| s.progress.global_step);
     if let Some(s) = &snapshot {
         tracing::info!(
@@ -142,6 +165,7 @@ pub fn run(args: &TrainArgs) -> Result<String> {
     let stop = Arc::new(AtomicBool::new(false));
     runtime.spawn(watch_signals(stop.clone()));
 
+    let mix = finetune.as_ref().map(|f| f.mix.clone());
     let mut source: Box<dyn BatchSource> = match cfg.data.source {
         DataSource::Local => {
             let dataset = navifleet_dataset::DatasetConfig {
@@ -149,11 +173,29 @@ pub fn run(args: &TrainArgs) -> Result<String> {
                 seed: cfg.loader.seed,
                 ..Default::default()
             };
-            Box::new(LocalLoader::open(&cfg.data.local, dataset, cfg.loader.clone(), cfg.data.threads)?)
+            let mut dirs = cfg.data.local.clone();
+            if let Some(f) = &finetune
+                && f.fleet_dir.exists()
+                && !dirs.contains(&f.fleet_dir)
+            {
+                dirs.push(f.fleet_dir.clone());
+            }
+            let mut local = LocalLoader::open(&dirs, dataset, cfg.loader.clone(), cfg.data.threads)?;
+            if let Some(mix) = &mix {
+                local.set_mix(mix);
+                log_mix(&local.catalogue().mix_counts(), mix);
+            }
+            Box::new(local)
         }
         DataSource::Workers => {
             let _inside = runtime.enter();
-            Box::new(DistributedLoader::start(session.clone(), keys.clone(), cfg.loader.clone(), &cfg.data.sample)?)
+            Box::new(DistributedLoader::start_mixed(
+                session.clone(),
+                keys.clone(),
+                cfg.loader.clone(),
+                &cfg.data.sample,
+                mix,
+            )?)
         }
     };
     let total = cfg.train.max_steps;
@@ -193,6 +235,13 @@ pub fn run(args: &TrainArgs) -> Result<String> {
     drop(host);
     runtime.block_on(async { session.close().await.ok() });
     Ok(out)
+}
+
+/// One log line per mix group: samples available and taken per epoch.
+fn log_mix(counts: &[(u64, u64)], mix: &DataMix) {
+    for (name, (available, taken)) in mix.names().iter().zip(counts) {
+        tracing::info!(group = %name, available, per_epoch = taken, "fine-tune mix");
+    }
 }
 
 /// Sets `stop` on SIGINT or SIGTERM: the loop then saves a snapshot and returns.

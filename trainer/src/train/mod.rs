@@ -218,6 +218,40 @@ impl Trainer {
         Ok(t)
     }
 
+    /// Starts this fresh run from a published policy blob (fine-tuning): the network (and the
+    /// EMA) take the blob's weights, a CVAE prior is loaded and stays frozen, the CVAE
+    /// pre-training stage is skipped, and `parent` becomes the parent of the first checkpoint
+    /// this run publishes. The run's model configuration must be the blob's (the `finetune`
+    /// command writes the blob's configuration as the run's model file).
+    pub fn init_from_blob(&mut self, blob: &[u8], parent: &str) -> Result<()> {
+        if self.progress.global_step != 0 {
+            bail!("a fine-tune starts from a checkpoint only before its first step");
+        }
+        let sections = navifleet_policy::checkpoint::blob_sections(blob)?;
+        let find = |name: &str| sections.iter().find(|(n, _)| n == name).map(|(_, b)| *b);
+        let sidecar_bytes =
+            find(navifleet_policy::checkpoint::SIDECAR_FILE).context("the checkpoint has no sidecar")?;
+        let sidecar = PolicySidecar::from_json(sidecar_bytes, std::path::Path::new("policy.json"))?;
+        if model_digest(&sidecar.config) != self.progress.model_digest {
+            bail!("the checkpoint's model configuration differs from the run's; fine-tune with the checkpoint's own");
+        }
+        let weights = find(navifleet_policy::checkpoint::MODEL_FILE).context("the checkpoint has no weights")?;
+        self.model = navifleet_policy::checkpoint::module_from_bytes(self.model.clone(), weights.to_vec())?;
+        self.ema = ema::Ema::new(self.model.valid(), 0);
+        self.cvae = match (self.cvae.take(), find(navifleet_policy::checkpoint::CVAE_FILE)) {
+            (Some(c), Some(bytes)) => {
+                Some(navifleet_policy::checkpoint::module_from_bytes(c, bytes.to_vec())?.no_grad())
+            }
+            (Some(_), None) => bail!("the run uses the CVAE prior but the checkpoint carries no CVAE"),
+            (None, _) => None,
+        };
+        self.cvae_optim = None;
+        self.progress.stage = Stage::Policy;
+        self.progress.kl = None;
+        self.progress.last_checkpoint = Some(parent.to_owned());
+        Ok(())
+    }
+
     /// Where the run stands.
     pub fn progress(&self) -> &TrainProgress {
         &self.progress
