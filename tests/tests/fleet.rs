@@ -85,8 +85,14 @@ impl Setup {
 
     fn agent(&self, robot: &str) -> Proc {
         let data = self.dir.join("robots").join(robot);
-        let mut args: Vec<String> =
-            vec!["run".into(), "--config".into(), self.dir.join("agent.toml").display().to_string()];
+        // Debug lines of the checkpoint loader show a download in progress (chunk by chunk).
+        let mut args: Vec<String> = vec![
+            "--log-level".into(),
+            "info,navifleet_agent::loader=debug".into(),
+            "run".into(),
+            "--config".into(),
+            self.dir.join("agent.toml").display().to_string(),
+        ];
         for (flag, value) in [
             ("--robot", robot.to_owned()),
             ("--group", "lab".to_owned()),
@@ -152,8 +158,10 @@ impl Watch {
                 return;
             }
             if start.elapsed() > limit {
-                let st = self.statuses.lock().unwrap();
-                let view: Vec<String> = st
+                let view: Vec<String> = self
+                    .statuses
+                    .lock()
+                    .unwrap()
                     .latest
                     .values()
                     .map(|s| {
@@ -204,7 +212,7 @@ local = ["{base}"]
 [checkpoint]
 key = "{dir}/trainer.key"
 store = "{dir}/store"
-keep_last = 10
+keep_last = 50
 
 [eval]
 scenes = ["indoor"]
@@ -235,6 +243,12 @@ stage_timeout_s = 600
 }
 
 const AGENT_TOML: &str = r#"
+[checkpoints]
+in_flight = 1
+query_timeout_ms = 1000
+retry_initial_ms = 500
+retry_max_ms = 2000
+
 [control]
 latency_budget_ms = 10000
 max_steps = 40
@@ -321,7 +335,30 @@ async fn rollouts_gates_refusals_crash_recovery_and_the_finetune_flywheel() {
     let a = train("a", &[]);
     let b = train("b", &["--max-steps", "8"]);
     let c = train("c", &["--max-steps", "6", "--key", &rogue.display().to_string()]);
-    assert!(a != b && b != c && a != c);
+    // D: to be damaged in the store. E: published in 4 KiB chunks, so its download takes long
+    // enough to be cut in the middle.
+    let d = train("d", &["--max-steps", "10"]);
+    let small_chunks = dir.join("small-chunks.toml");
+    let text = std::fs::read_to_string(&config).unwrap().replace("keep_last = 50", "keep_last = 50\nchunk_size = 4096");
+    std::fs::write(&small_chunks, text).unwrap();
+    let e = {
+        let sc = small_chunks.display().to_string();
+        let mut a = vec!["train", "--config", &sc, "--name", "e", "--max-steps", "12"];
+        a.extend_from_slice(&offline);
+        let (ok, out) = s.trainer("train-e", &a);
+        assert!(ok, "{out}");
+        last_checkpoint(&out)
+    };
+    let ids: HashSet<&String> = [&a, &b, &c, &d, &e].into_iter().collect();
+    assert_eq!(ids.len(), 5, "five different checkpoints");
+    // Tamper with D's manifest on the daemon's disk: claim another step, keep the signature. The
+    // daemon still serves it (it checks a manifest's form, not its signer); robots must refuse it.
+    let store = CheckpointStore::open(dir.join("store")).unwrap();
+    let mut forged = store.manifest(&CheckpointId::new(d.as_str()).unwrap()).unwrap();
+    forged.content.step += 1000;
+    std::fs::write(dir.join("store").join(&d).join("manifest.bin"), navifleet_protocol::encode(&forged).unwrap())
+        .unwrap();
+    drop(store);
 
     // The daemon, an evaluation worker, three robots.
     let mut daemon = Proc::spawn(
@@ -428,6 +465,61 @@ async fn rollouts_gates_refusals_crash_recovery_and_the_finetune_flywheel() {
         .await;
     assert!(watch.statuses.lock().unwrap().ran.values().all(|ran| !ran.contains(&c)), "nobody ran C");
     let _ = s.rollout("unpin-c", &["unpin", "group:lab"]);
+
+    // ... and D, whose manifest no longer matches its signature: refused by every robot too.
+    let _ = s.rollout("pin-d", &["pin", "group:lab", &d]);
+    watch
+        .until("every robot refused the forged D", Duration::from_secs(200), |st| {
+            ROBOTS.iter().all(|r| {
+                st.latest.get(*r).is_some_and(|x| {
+                    x.rejected.as_ref().map(|c| c.to_string()).as_deref() == Some(d.as_str())
+                        && active(x).as_deref() == Some(a.as_str())
+                })
+            })
+        })
+        .await;
+    assert!(watch.statuses.lock().unwrap().ran.values().all(|ran| !ran.contains(&d)), "nobody ran D");
+    let _ = s.rollout("unpin-d", &["unpin", "group:lab"]);
+
+    // 4b. The network cut mid-download: r1 is told to run E; once chunks are arriving the daemon
+    // (its only holder, and the hub r1 reaches everything through) is frozen for 12 s. r1 keeps
+    // driving (it records episodes), then the download resumes and E is verified and swapped in.
+    let log1 = s.logs().join("r1.log");
+    let fetching = |log: &Path| {
+        std::fs::read_to_string(log)
+            .unwrap_or_default()
+            .lines()
+            .any(|l| l.contains("fetching checkpoint") && l.contains(&e[..16]) && !l.contains("done=0 "))
+    };
+    let _ = s.rollout("pin-e", &["pin", "robot:r1", &e]);
+    let start = Instant::now();
+    while !fetching(&log1) {
+        assert!(start.elapsed() < Duration::from_secs(120), "r1 never started fetching E");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    daemon.signal("STOP");
+    let episodes = |r: &str| {
+        std::fs::read_dir(dir.join("robots").join(r).join("spool"))
+            .map(|d| d.flatten().filter(|f| f.file_name().to_string_lossy().ends_with(".mcap")).count())
+            .unwrap_or(0)
+    };
+    let before = episodes("r1");
+    tokio::time::sleep(Duration::from_secs(12)).await;
+    let during = episodes("r1");
+    daemon.signal("CONT");
+    assert!(during > before, "r1 kept driving and recording while cut off ({before} → {during} episodes)");
+    watch
+        .until("r1 runs E after the cut", Duration::from_secs(200), |st| {
+            st.latest.get("r1").and_then(active).as_deref() == Some(e.as_str())
+        })
+        .await;
+    let verified = std::fs::read_to_string(&log1)
+        .unwrap()
+        .lines()
+        .find(|l| l.contains("checkpoint verified") && l.contains(&e[..16]))
+        .expect("r1 verified E")
+        .to_owned();
+    assert!(!verified.contains("reused=0"), "the download resumed from the chunks it had: {verified}");
 
     // 5. r3 SIGKILLed in the middle of a recording (a chunk of it already on disk), restarted.
     let spool3 = dir.join("robots/r3/spool");
