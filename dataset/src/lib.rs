@@ -65,7 +65,7 @@ pub use episode::{
 };
 pub use error::{Error, Result};
 pub use files::{EPISODE_EXTENSION, EpisodeFiles, MAX_EPISODE_FILES, file_sha256, find_episodes};
-pub use fsutil::{PARTIAL_SUFFIX, write_atomic};
+pub use fsutil::{PARTIAL_SUFFIX, try_lock_file, write_atomic};
 pub use index::{DatasetIndex, EpisodeInfo};
 pub use limits::ReadLimits;
 pub use sample::{Sample, SampleConfig, SampleId, SamplePlan};

@@ -33,7 +33,7 @@ pub mod scan;
 mod sidecar;
 
 use std::collections::HashMap;
-use std::fs::{File, OpenOptions};
+use std::fs::File;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -212,18 +212,9 @@ impl Spool {
         config.validate()?;
         std::fs::create_dir_all(dir).map_err(|e| SpoolError::io("create dir", dir, e))?;
         let lock_path = dir.join(LOCK_FILE);
-        let lock = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&lock_path)
-            .map_err(|e| SpoolError::io("open", &lock_path, e))?;
-        match lock.try_lock() {
-            Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => return Err(SpoolError::Locked { dir: dir.to_path_buf() }),
-            Err(std::fs::TryLockError::Error(e)) => return Err(SpoolError::io("lock", &lock_path, e)),
-        }
+        let lock = navifleet_dataset::try_lock_file(&lock_path)
+            .map_err(|e| SpoolError::io("lock", &lock_path, e))?
+            .ok_or_else(|| SpoolError::Locked { dir: dir.to_path_buf() })?;
         let (pending, report) = scan::scan(dir)?;
         let state = State { pending, ..State::default() };
         let shared = Arc::new(Shared {

@@ -19,7 +19,7 @@
 //! Fine-tuning reads the index with [`IngestIndex::load`] (read-only, safe while an ingest runs).
 
 use std::collections::HashMap;
-use std::fs::{File, OpenOptions};
+use std::fs::File;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::UNIX_EPOCH;
@@ -125,18 +125,9 @@ impl IngestIndex {
     pub fn open(dir: &Path) -> Result<IngestIndex> {
         std::fs::create_dir_all(dir).map_err(|e| IngestError::io("create dir", dir, e))?;
         let lock_path = dir.join(LOCK_FILE);
-        let lock = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&lock_path)
-            .map_err(|e| IngestError::io("open", &lock_path, e))?;
-        match lock.try_lock() {
-            Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => return Err(IngestError::Locked { dir: dir.to_path_buf() }),
-            Err(std::fs::TryLockError::Error(e)) => return Err(IngestError::io("lock", &lock_path, e)),
-        }
+        let lock = navifleet_dataset::try_lock_file(&lock_path)
+            .map_err(|e| IngestError::io("lock", &lock_path, e))?
+            .ok_or_else(|| IngestError::Locked { dir: dir.to_path_buf() })?;
         let mut entries = HashMap::new();
         for (robot, rdir) in robot_dirs(dir)? {
             let listing = list(&rdir)?;
