@@ -69,6 +69,19 @@ pub fn write_atomic(target: &Path, bytes: &[u8]) -> Result<()> {
     result
 }
 
+/// Takes an exclusive advisory lock on the file at `path` (created if missing), so one process
+/// (and one handle within it) owns a folder at a time: a robot's episode spool, a trainer's
+/// ingest folder. `Ok(None)` when someone else holds it; the lock lasts as long as the returned
+/// handle.
+pub fn try_lock_file(path: &Path) -> std::io::Result<Option<File>> {
+    let file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path)?;
+    match file.try_lock() {
+        Ok(()) => Ok(Some(file)),
+        Err(std::fs::TryLockError::WouldBlock) => Ok(None),
+        Err(std::fs::TryLockError::Error(e)) => Err(e),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -90,18 +103,5 @@ mod tests {
         write_atomic(&t, b"two").unwrap();
         assert_eq!(std::fs::read(&t).unwrap(), b"two");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
-    }
-}
-
-/// Takes an exclusive advisory lock on the file at `path` (created if missing), so one process
-/// (and one handle within it) owns a folder at a time: a robot's episode spool, a trainer's
-/// ingest folder. `Ok(None)` when someone else holds it; the lock lasts as long as the returned
-/// handle.
-pub fn try_lock_file(path: &Path) -> std::io::Result<Option<File>> {
-    let file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path)?;
-    match file.try_lock() {
-        Ok(()) => Ok(Some(file)),
-        Err(std::fs::TryLockError::WouldBlock) => Ok(None),
-        Err(std::fs::TryLockError::Error(e)) => Err(e),
     }
 }
