@@ -2,7 +2,8 @@
 //! hub by default) it serves the run's checkpoint store (robots and workers fetch from it), runs
 //! the rollout controller (fleet membership, every robot's status, desired states, the admin
 //! queryable the `rollout` and `fleet` commands talk to), evaluates checkpoints on the workers
-//! when a rollout needs it, and ingests the episodes robots upload into `fleet.episodes_dir`. SIGINT/SIGTERM stop every component and wait for them.
+//! when a rollout needs it, and ingests the episodes robots upload into `fleet.episodes_dir`.
+//! SIGINT/SIGTERM stop every component and wait for them.
 //!
 //! [`Services`] is the composition: [`Services::start`] declares the components on a session,
 //! [`Services::spawn`] adds another one (a task that ends when told to stop), and
