@@ -45,6 +45,31 @@ fn every_field_round_trips() {
     assert_eq!(r.jpeg(0).unwrap(), steps[0].jpeg);
 }
 
+/// What is known only at the end (why the episode ended) lands in the final metadata record;
+/// an empty key is refused at finish, not silently written.
+#[test]
+fn annotations_made_during_recording_are_in_the_finished_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("a.mcap");
+    let mut w =
+        EpisodeWriter::create(&path, EpisodeMeta::new("a", Source::Fleet, 0.25, 4.0), WriterConfig::default()).unwrap();
+    w.add_step(&common::arc_steps(1, 32, 24)[0]).unwrap();
+    w.annotate("termination", "step_cap");
+    w.finish(None).unwrap();
+    let r = EpisodeReader::open(&path).unwrap();
+    assert_eq!(r.meta().extra.get("termination").map(String::as_str), Some("step_cap"));
+
+    let mut w = EpisodeWriter::create(
+        dir.path().join("b.mcap"),
+        EpisodeMeta::new("b", Source::Fleet, 0.25, 4.0),
+        WriterConfig::default(),
+    )
+    .unwrap();
+    w.add_step(&common::arc_steps(1, 32, 24)[0]).unwrap();
+    w.annotate("", "x");
+    assert!(w.finish(None).is_err());
+}
+
 #[test]
 fn writer_rejects_bad_steps_and_overwrites() {
     let dir = tempfile::tempdir().unwrap();

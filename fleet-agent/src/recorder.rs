@@ -252,8 +252,20 @@ impl EpisodeRecorder {
         self.recording.episode()
     }
 
-    /// Finishes the file with `outcome` and makes it pending for upload.
-    pub fn finish(self, outcome: Outcome, interventions: u32) -> Result<SpooledEpisode, SpoolError> {
+    /// Finishes the file with `outcome` and makes it pending for upload; `termination` (why the
+    /// episode ended) and the environment's end-of-episode `extra` keys go into the file's
+    /// metadata (`extra.termination`, `extra.<key>`).
+    pub fn finish(
+        mut self,
+        outcome: Outcome,
+        interventions: u32,
+        termination: &str,
+        extra: &std::collections::BTreeMap<String, String>,
+    ) -> Result<SpooledEpisode, SpoolError> {
+        self.recording.annotate("termination", termination);
+        for (k, v) in extra {
+            self.recording.annotate(k.clone(), v.clone());
+        }
         self.recording.finish(outcome, interventions)
     }
 }

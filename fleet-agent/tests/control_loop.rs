@@ -102,6 +102,11 @@ fn a_small_policy_drives_within_limits_and_every_tick_is_recorded() {
         }
         assert_eq!(meta.extra["agent.groups"], "canary,lab");
         assert!(meta.extra.contains_key("agent.version") && meta.outcome.is_some());
+        // Known only at the end: why the episode ended and the environment's final state.
+        let termination = meta.extra.get("termination").map(String::as_str).unwrap_or_default();
+        let known = ["goal_reached", "timeout", "stuck", "cancelled", "policy_at_goal", "step_cap", "interrupted"];
+        assert!(known.contains(&termination), "termination {termination:?} in {:?}", meta.extra);
+        assert!(meta.extra.contains_key("sim.final_goal_distance_m"), "{:?}", meta.extra);
         let ticks: Vec<_> = seen.iter().filter(|s| s.episode == i).collect();
         assert_eq!(reader.len(), ticks.len(), "one recorded step per tick");
         for (f, s) in reader.frames().iter().zip(&ticks) {

@@ -253,6 +253,13 @@ impl EpisodeWriter {
         Ok(())
     }
 
+    /// Adds `key = value` to the metadata's `extra` map for what is known only at the end of an
+    /// episode (why it ended, the environment's final state). It lands in the final metadata
+    /// record that [`EpisodeWriter::finish`] writes; a crashed file keeps the first record.
+    pub fn annotate(&mut self, key: impl Into<String>, value: impl Into<String>) {
+        self.meta.extra.insert(key.into(), value.into());
+    }
+
     /// Writes the outcome and the summary, fsyncs, and moves the file to its final name.
     pub fn finish(mut self, outcome: Option<Outcome>) -> Result<FinishedEpisode> {
         self.meta.outcome = outcome;

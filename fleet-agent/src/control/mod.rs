@@ -375,7 +375,7 @@ impl<'a> Episode<'a> {
         let success = outcome.success && !matches!(reason, EndReason::Interrupted | EndReason::Error(_));
         if let Some(rec) = recording {
             let o = Outcome { success, collisions: outcome.collisions, path_length_m: outcome.path_length_m };
-            match rec.finish(o, self.interventions) {
+            match rec.finish(o, self.interventions, &outcome.termination, &outcome.extra) {
                 Ok(spooled) => {
                     self.recorded = true;
                     self.shared.metrics().recorded += 1;

@@ -67,6 +67,14 @@ impl Recording {
         writer.add_step(step).map_err(|e| SpoolError::episode(self.episode.as_str(), e))
     }
 
+    /// Adds end-of-episode provenance (`extra.<key>` in the file's metadata; see
+    /// [`EpisodeWriter::annotate`]). Ignored once the recording was salvaged.
+    pub fn annotate(&mut self, key: impl Into<String>, value: impl Into<String>) {
+        if let Some(w) = self.writer.as_mut() {
+            w.annotate(key, value);
+        }
+    }
+
     /// Finishes the MCAP with `outcome` ([`EpisodeWriter::finish`]), hashes it, writes the
     /// sidecar atomically and makes the episode pending. On failure what was recorded is
     /// salvaged as a recovered episode where possible (and otherwise on the next open).
