@@ -89,6 +89,10 @@ struct AgentArgs {
     /// Stop after N episodes (0: run until SIGINT/SIGTERM).
     #[arg(long, default_value_t = 0, env = "NAVIFLEET_AGENT_EPISODES")]
     episodes: u64,
+    /// Stop (as on SIGTERM) when the parent process exits: for a supervisor that starts agents
+    /// as its children, such as `navifleet-trainer demo`.
+    #[arg(long)]
+    exit_with_parent: bool,
     /// Network flags (the agent is a member by default: it connects to the hub).
     #[command(flatten)]
     net: NetworkArgs,
@@ -170,16 +174,27 @@ fn one_line(e: &anyhow::Error) -> String {
     line.replace('\n', " ")
 }
 
-/// Resolves on SIGINT or SIGTERM.
-async fn signals() {
+/// Resolves on SIGINT or SIGTERM, or with `watch_parent` when the parent process exits.
+async fn signals(watch_parent: bool) {
     use tokio::signal::unix::{SignalKind, signal};
     let (Ok(mut term), Ok(mut int)) = (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) else {
         tracing::warn!("cannot watch SIGINT/SIGTERM");
         return std::future::pending().await;
     };
+    let parent = std::os::unix::process::parent_id();
+    let orphaned = async {
+        if !watch_parent {
+            return std::future::pending().await;
+        }
+        let mut tick = tokio::time::interval(Duration::from_millis(250));
+        while std::os::unix::process::parent_id() == parent {
+            tick.tick().await;
+        }
+    };
     tokio::select! {
         _ = term.recv() => tracing::info!("SIGTERM"),
         _ = int.recv() => tracing::info!("SIGINT"),
+        () = orphaned => tracing::info!("the parent process exited"),
     }
 }
 
@@ -219,7 +234,7 @@ fn run_agent(args: &AgentArgs) -> Result<String> {
             spool: spool.clone(),
             max_episodes: args.episodes,
         };
-        let result = run(parts, signals()).await;
+        let result = run(parts, signals(args.exit_with_parent)).await;
         if let (Some(uploader), Some(spool)) = (uploader, &spool) {
             let until = Instant::now() + grace;
             while !spool.pending().is_empty() && Instant::now() < until {

@@ -12,12 +12,14 @@
 //! | `commands::serve` | the control-plane daemon: checkpoint store served, rollout controller, admin queryable |
 //! | `commands::rollout` | the operator's rollout commands (start, status, pause, resume, abort, rollback, pin, unpin) |
 //! | `commands::fleet` | the fleet table as the rollout daemon sees it |
+//! | `demo` | the whole loop on one machine: data, workers, training, rollout to simulated robots, fine-tuning, report |
 //! | `host` | the training loop's hooks: metrics, charts, state, publishing, periodic evaluation |
 //! | `evaluate` | one evaluation end to end: schedule, gather, report, record in the manifest |
 //!
 //! Logs go to stderr, reports to stdout. Exit status 0 on success, 1 with one `error:` line.
 
 mod commands;
+mod demo;
 mod evaluate;
 mod host;
 
@@ -63,6 +65,9 @@ enum Command {
     Rollout(commands::rollout::RolloutArgs),
     /// The fleet as the rollout daemon sees it.
     Fleet(commands::fleet::FleetArgs),
+    /// The whole loop on this machine, no setup: expert data, workers, training, evaluation,
+    /// a staged rollout to simulated robots, their episodes, fine-tuning, before/after report.
+    Demo(Box<demo::DemoArgs>),
 }
 
 fn init_logging(level: Option<&str>) -> anyhow::Result<()> {
@@ -96,7 +101,12 @@ fn one_line(e: &anyhow::Error) -> String {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if let Err(e) = init_logging(cli.log_level.as_deref()) {
+    // The demo logs into its own folder, which it creates first.
+    let logging = match &cli.command {
+        Command::Demo(_) => Ok(()),
+        _ => init_logging(cli.log_level.as_deref()),
+    };
+    if let Err(e) = logging {
         eprintln!("error: {}", one_line(&e));
         return ExitCode::FAILURE;
     }
@@ -110,6 +120,7 @@ fn main() -> ExitCode {
         Command::Serve(a) => commands::serve::run(a),
         Command::Rollout(a) => commands::rollout::run(a),
         Command::Fleet(a) => commands::fleet::run(a),
+        Command::Demo(a) => demo::run(a, cli.log_level.as_deref()),
     };
     match out {
         Ok(text) => {

@@ -19,7 +19,7 @@ use navifleet_trainer::config::FleetSelect;
 use navifleet_trainer::finetune::{FinetuneRecord, find_checkpoint, scan_fleet};
 use navifleet_trainer::train::state::StateDir;
 
-use super::train::{FinetunePlan, TrainArgs};
+use super::train::{FinetunePlan, RunOutcome, TrainArgs};
 
 /// Flags of `finetune`; besides these, every `train` flag applies.
 #[derive(Debug, clap::Args)]
@@ -56,6 +56,11 @@ fn parse_select(s: &str) -> Result<FleetSelect> {
 
 /// Starts (or resumes) the fine-tune.
 pub fn run(args: &FinetuneArgs) -> Result<String> {
+    Ok(execute(args)?.report)
+}
+
+/// Starts (or resumes) the fine-tune; the outcome's report starts with what it trained on.
+pub fn execute(args: &FinetuneArgs) -> Result<RunOutcome> {
     let mut cfg = super::train::resolve(&args.train)?;
     if let Some(m) = &args.mix {
         cfg.fleet.mix = m.clone();
@@ -133,10 +138,12 @@ pub fn run(args: &FinetuneArgs) -> Result<String> {
     );
     let parent = navifleet_protocol::CheckpointId::new(record.parent.as_str())?;
     let plan = FinetunePlan { blob, parent: parent.clone(), mix, fleet_dir: record.fleet_dir.clone() };
-    let report = super::train::execute(cfg, &args.train, Some(plan))?;
-    Ok(format!(
-        "fine-tune of {parent} on {selected} of {} fleet episodes ({})\n{report}",
+    let mut outcome = super::train::execute(cfg, &args.train, Some(plan))?;
+    outcome.report = format!(
+        "fine-tune of {parent} on {selected} of {} fleet episodes ({})\n{}",
         record.fleet.len(),
-        record.mix
-    ))
+        record.mix,
+        outcome.report
+    );
+    Ok(outcome)
 }

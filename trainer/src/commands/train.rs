@@ -94,7 +94,19 @@ pub fn resolve(args: &TrainArgs) -> Result<TrainerConfig> {
 /// Runs (or resumes) the training run.
 pub fn run(args: &TrainArgs) -> Result<String> {
     let cfg = resolve(args)?;
-    execute(cfg, args, None)
+    Ok(execute(cfg, args, None)?.report)
+}
+
+/// What a finished (or stopped) run leaves: what to print, and the facts callers act on.
+pub struct RunOutcome {
+    /// The report `train` prints.
+    pub report: String,
+    /// The run folder.
+    pub run_dir: PathBuf,
+    /// The last checkpoint published, if any.
+    pub last_checkpoint: Option<CheckpointId>,
+    /// Whether the run reached its end (rather than being stopped by a signal).
+    pub finished: bool,
 }
 
 /// What makes a run a fine-tune (see `commands::finetune`).
@@ -110,7 +122,7 @@ pub struct FinetunePlan {
 }
 
 /// Runs (or resumes) a run of `cfg`, a fine-tune when `finetune` is given.
-pub fn execute(cfg: TrainerConfig, args: &TrainArgs, finetune: Option<FinetunePlan>) -> Result<String> {
+pub fn execute(cfg: TrainerConfig, args: &TrainArgs, finetune: Option<FinetunePlan>) -> Result<RunOutcome> {
     let run_dir = cfg.run_dir();
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let state = StateDir::open(&run_dir)?;
@@ -234,7 +246,8 @@ pub fn execute(cfg: TrainerConfig, args: &TrainArgs, finetune: Option<FinetunePl
     }
     drop(host);
     runtime.block_on(async { session.close().await.ok() });
-    Ok(out)
+    let last_checkpoint = progress.last_checkpoint.as_deref().map(CheckpointId::new).transpose()?;
+    Ok(RunOutcome { report: out, run_dir, last_checkpoint, finished: end == RunEnd::Finished })
 }
 
 /// One log line per mix group: samples available and taken per epoch.
