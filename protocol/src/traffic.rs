@@ -10,11 +10,14 @@ use zenoh::qos::{CongestionControl, Priority};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum TrafficClass {
     /// Small messages that must arrive and should arrive fast: leases, revokes, credits, lease
-    /// outcomes, desired state, acks, eval jobs. Blocking under congestion is right: they are
-    /// tiny, and losing a credit or a lease would stall the pipeline.
+    /// outcomes, desired state, fleet status, acks, eval jobs. Blocking under congestion is
+    /// right: they are tiny, and losing a credit or a lease would stall the pipeline. Fleet status
+    /// is here, not in [`TrafficClass::Telemetry`], because the rollout controller acts on its
+    /// changes (a robot reporting a rejected checkpoint triggers a rollback).
     Control,
-    /// Periodic state where the next message supersedes the last: heartbeats, fleet status.
-    /// Dropped under congestion rather than delaying anything.
+    /// Periodic messages where the next one supersedes the last: worker heartbeats, episode
+    /// offers (re-sent until acknowledged). Dropped under congestion rather than delaying
+    /// anything.
     Telemetry,
     /// Large payloads: sample batches, checkpoint and episode chunks. Lowest data priority so it
     /// never delays control; blocking, because the credit protocol already bounds what is in

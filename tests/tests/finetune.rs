@@ -151,4 +151,9 @@ fn a_finetune_starts_from_the_checkpoint_and_trains_on_fleet_episodes() {
     // Starting it again without --resume is refused; --resume continues it.
     let (ok, out2) = trainer("ft-again", &a.iter().map(String::as_str).collect::<Vec<_>>(), logs);
     assert!(!ok && out2.contains("already holds a fine-tune"), "{out2}");
+    // ... and so is continuing it as a plain run, which would drop its mix.
+    let plain: Vec<&str> =
+        ["train", "--config", &cfg_s, "--name", "ft", "--resume"].into_iter().chain(net.iter().copied()).collect();
+    let (ok, out3) = trainer("ft-as-train", &plain, logs);
+    assert!(!ok && out3.contains("holds a fine-tune; continue it with"), "{out3}");
 }

@@ -94,6 +94,14 @@ pub fn resolve(args: &TrainArgs) -> Result<TrainerConfig> {
 /// Runs (or resumes) the training run.
 pub fn run(args: &TrainArgs) -> Result<String> {
     let cfg = resolve(args)?;
+    // A fine-tune's folder resumed as a plain run would lose its mix and frozen selection.
+    if navifleet_trainer::finetune::FinetuneRecord::load(&cfg.run_dir())?.is_some() {
+        bail!(
+            "{} holds a fine-tune; continue it with `navifleet-trainer finetune --name {} --resume`",
+            cfg.run_dir().display(),
+            cfg.run.name
+        );
+    }
     Ok(execute(cfg, args, None)?.report)
 }
 
