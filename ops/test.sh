@@ -12,6 +12,11 @@ python3 -m pip install --quiet --disable-pip-version-check \
 }
 export NAVIFLEET_REQUIRE_PY=1
 
+# zenohd, the Zenoh router, at our zenoh version: the secure-network test runs the real one with
+# the TLS + access-control config `navifleet-ops` generates (built once, ~5 min; then reused).
+NAVIFLEET_ZENOHD="$(./ops/install-zenohd.sh)"
+export NAVIFLEET_ZENOHD
+
 cargo fmt --all --check
 cargo clippy --workspace --all-targets -- -D warnings
 # Decoder fuzzing, bounded (protocol/tests/fuzz_decode.rs).

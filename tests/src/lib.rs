@@ -35,6 +35,7 @@ pub fn binary(name: &str) -> PathBuf {
             .args(["build", "--quiet", "--profile", &profile, "-p", "navifleet-worker", "--bin", "navifleet-worker"])
             .args(["-p", "navifleet-trainer", "--bin", "navifleet-trainer"])
             .args(["-p", "navifleet-agent", "--bin", "navifleet-agent"])
+            .args(["-p", "navifleet-ops", "--bin", "navifleet-ops"])
             .current_dir(env!("CARGO_MANIFEST_DIR"))
             .status()
             .expect("run cargo build");

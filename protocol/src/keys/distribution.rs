@@ -89,6 +89,10 @@ impl Keys {
     pub fn desired(&self, robot: &RobotId) -> String {
         self.fill(&DESIRED, &[robot.as_str()])
     }
+    /// `nf/<d>/fleet/desired/*`: every robot's desired state (the trainer's ACL rule).
+    pub fn all_desired(&self) -> String {
+        self.wildcard(&DESIRED)
+    }
     /// Parses [`Keys::desired`].
     pub fn parse_desired(&self, key: &str) -> Result<RobotId> {
         let [r] = self.split(&DESIRED, key)?;
@@ -183,6 +187,7 @@ mod tests {
         assert_eq!(k.parse_agent(&k.agent(&r())).unwrap(), r());
         assert_eq!(k.agents(), "nf/lab-1/fleet/agents/*");
         assert_eq!(k.parse_desired(&k.desired(&r())).unwrap(), r());
+        assert_eq!(k.all_desired(), "nf/lab-1/fleet/desired/*");
         assert_eq!(k.parse_status(&k.status(&r())).unwrap(), r());
         assert_eq!(k.all_status(), "nf/lab-1/fleet/status/*");
     }

@@ -92,6 +92,10 @@ impl Keys {
     pub fn all_batches(&self) -> String {
         self.wildcard(&BATCH)
     }
+    /// `nf/<d>/train/batch/<worker>/*`: every batch of one worker (its ACL rule).
+    pub fn worker_batches(&self, worker: &WorkerId) -> String {
+        self.fill(&BATCH, &[worker.as_str()])
+    }
 
     /// `nf/<d>/train/credit/<worker>`: flow-control credits for the worker.
     pub fn credit(&self, worker: &WorkerId) -> String {
@@ -186,6 +190,7 @@ mod tests {
         assert_eq!(k.batch(&w(), 42), "nf/lab-1/train/batch/w-7/42");
         assert_eq!(k.parse_batch(&k.batch(&w(), u64::MAX)).unwrap(), (w(), u64::MAX));
         assert_eq!(k.all_batches(), "nf/lab-1/train/batch/*/*");
+        assert_eq!(k.worker_batches(&w()), "nf/lab-1/train/batch/w-7/*");
         assert!(k.parse_batch("nf/lab-1/train/batch/w-7/042").is_err());
         assert_eq!(k.parse_credit(&k.credit(&w())).unwrap(), w());
         assert_eq!(k.parse_progress(&k.progress(&w())).unwrap(), w());
@@ -216,6 +221,7 @@ mod tests {
             k.lease(&w()),
             k.batch(&w(), 0),
             k.all_batches(),
+            k.worker_batches(&w()),
             k.credit(&w()),
             k.progress(&w()),
             k.eval_jobs(&w()),
