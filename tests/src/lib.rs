@@ -31,7 +31,28 @@ pub fn binary(name: &str) -> PathBuf {
             Some("debug") | None => "dev".to_owned(),
             Some(other) => other.to_owned(),
         };
-        let status = Command::new(cargo)
+        let mut build = Command::new(cargo);
+        // `cargo test` gave this process the test package's variables (CARGO_PKG_NAME,
+        // CARGO_MANIFEST_DIR, ...). Build scripts with `rerun-if-env-changed` on them (ring)
+        // would rebuild — and the whole Zenoh stack after them — here and again on the next
+        // plain `cargo build`/`cargo test`.
+        for (name, _) in std::env::vars() {
+            let set_for_package = name.starts_with("CARGO_PKG_")
+                || matches!(
+                    name.as_str(),
+                    "CARGO_MANIFEST_DIR"
+                        | "CARGO_MANIFEST_PATH"
+                        | "CARGO_MANIFEST_LINKS"
+                        | "CARGO_CRATE_NAME"
+                        | "CARGO_BIN_NAME"
+                        | "CARGO_PRIMARY_PACKAGE"
+                        | "CARGO_RUSTC_CURRENT_DIR"
+                );
+            if set_for_package {
+                build.env_remove(name);
+            }
+        }
+        let status = build
             .args(["build", "--quiet", "--profile", &profile, "-p", "navifleet-worker", "--bin", "navifleet-worker"])
             .args(["-p", "navifleet-trainer", "--bin", "navifleet-trainer"])
             .args(["-p", "navifleet-agent", "--bin", "navifleet-agent"])

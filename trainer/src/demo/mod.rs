@@ -57,10 +57,10 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=64))]
     pub robots: u32,
     /// Policy steps of the base training run.
-    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 600, value_parser = clap::value_parser!(u64).range(1..))]
     pub steps: u64,
     /// Policy steps of the fine-tune.
-    #[arg(long, default_value_t = 150, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
     pub finetune_steps: u64,
     /// Samples per batch.
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..=4096))]
@@ -69,7 +69,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub eval_episodes: u64,
     /// Fleet episodes to collect after the rollout, before fine-tuning.
-    #[arg(long, default_value_t = 6, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=100_000))]
     pub fleet_episodes: u64,
     /// Control-step cap of an episode, in evaluation and on the robots (4 Hz: 120 = 30 s).
     #[arg(long, default_value_t = 120, value_parser = clap::value_parser!(u32).range(10..=100_000))]

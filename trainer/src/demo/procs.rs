@@ -54,6 +54,15 @@ fn build_with_cargo(cargo: &Path, manifest_dir: &Path, target_dir: &Path) -> Res
     let profile = target_dir.file_name().and_then(|n| n.to_str()).unwrap_or("debug");
     let mut cmd = Command::new(cargo);
     cmd.current_dir(manifest_dir).args(["build", "-p", "navifleet-worker", "-p", "navifleet-agent"]);
+    // `cargo run` gave this process the variables of the trainer package (CARGO_PKG_NAME,
+    // CARGO_MANIFEST_DIR, ...). Build scripts that declare `rerun-if-env-changed` on them (ring
+    // does) would see them "changed" and rebuild, and with them half the tree, once here and once
+    // more on the next plain `cargo build`.
+    for (name, _) in std::env::vars_os() {
+        if name.to_str().is_some_and(cargo_run_variable) {
+            cmd.env_remove(&name);
+        }
+    }
     match profile {
         "debug" => {}
         "release" => {
@@ -69,6 +78,21 @@ fn build_with_cargo(cargo: &Path, manifest_dir: &Path, target_dir: &Path) -> Res
         bail!("`cargo build -p navifleet-worker -p navifleet-agent` failed ({status})");
     }
     Ok(())
+}
+
+/// Whether `name` is one of the variables cargo sets for the package it runs (not for itself).
+fn cargo_run_variable(name: &str) -> bool {
+    name.starts_with("CARGO_PKG_")
+        || matches!(
+            name,
+            "CARGO_MANIFEST_DIR"
+                | "CARGO_MANIFEST_PATH"
+                | "CARGO_MANIFEST_LINKS"
+                | "CARGO_CRATE_NAME"
+                | "CARGO_BIN_NAME"
+                | "CARGO_PRIMARY_PACKAGE"
+                | "CARGO_RUSTC_CURRENT_DIR"
+        )
 }
 
 /// One child process; its stdout and stderr go to `<log dir>/<name>.log`.
