@@ -11,10 +11,10 @@
 //!
 //! Decoding checks, in order: magic, version, kind (known, and the one asked for), the declared
 //! body length against the kind's limit, that the whole body is present, then decodes the body
-//! with a bincode allocation limit no larger than the next tier above the body length (so a length
-//! prefix inside the body can never allocate more than ~4× the bytes actually received), refuses
-//! trailing bytes, and finally runs the kind's [`Validate`](crate::Validate) checks. Each check that
-//! can run on a short prefix does, before [`Error::Truncated`] is reported.
+//! with a bincode allocation limit of 16× to 64× the body length (two tiers above it; see
+//! [`decode_body`]), refuses trailing bytes, and finally runs the kind's
+//! [`Validate`](crate::Validate) checks. Each check that can run on a short prefix does, before
+//! [`Error::Truncated`] is reported.
 
 use bincode::config::{self, Config};
 use serde::de::DeserializeOwned;
@@ -130,21 +130,29 @@ pub fn decode<T: Message>(bytes: &[u8]) -> Result<T> {
     Ok(msg)
 }
 
-/// bincode with an allocation limit of the smallest tier (powers of 4 from 4 KiB to 64 MiB) that
-/// holds the body: bincode's limit is a const generic, so the tiers are spelled out.
+/// The largest allocation a body may make while it is decoded: bodies above 4 MiB (bulk
+/// payloads, which are mostly bytes) may claim this much.
+pub const MAX_DECODE_ALLOCATION: usize = 256 << 20;
+
+/// bincode with an allocation limit two tiers (powers of 4) above the smallest tier that holds
+/// the body: between 16× and 64× its length, at least 64 KiB, at most [`MAX_DECODE_ALLOCATION`].
+/// bincode counts what the decoded value occupies in memory, which is larger than its encoding
+/// (a 1-byte varint becomes a `u64`, a 1-byte length a 24-byte `String`): with the limit at the
+/// body's own tier, a valid 36-shard announcement of 4 KiB was refused. A length prefix inside
+/// the body still cannot make the decoder allocate more than that bound. bincode's limit is a
+/// const generic, so the tiers are spelled out.
 fn decode_body<T: DeserializeOwned>(body: &[u8]) -> Result<(T, usize), bincode::error::DecodeError> {
     fn with<T: DeserializeOwned, C: Config>(body: &[u8], c: C) -> Result<(T, usize), bincode::error::DecodeError> {
         bincode::serde::decode_from_slice(body, c)
     }
     let c = config::standard();
     match body.len() {
-        n if n <= 1 << 12 => with(body, c.with_limit::<{ 1 << 12 }>()),
-        n if n <= 1 << 14 => with(body, c.with_limit::<{ 1 << 14 }>()),
-        n if n <= 1 << 16 => with(body, c.with_limit::<{ 1 << 16 }>()),
-        n if n <= 1 << 18 => with(body, c.with_limit::<{ 1 << 18 }>()),
-        n if n <= 1 << 20 => with(body, c.with_limit::<{ 1 << 20 }>()),
-        n if n <= 1 << 22 => with(body, c.with_limit::<{ 1 << 22 }>()),
-        n if n <= 1 << 24 => with(body, c.with_limit::<{ 1 << 24 }>()),
-        _ => with(body, c.with_limit::<MAX_BODY_LEN>()),
+        n if n <= 1 << 12 => with(body, c.with_limit::<{ 1 << 16 }>()),
+        n if n <= 1 << 14 => with(body, c.with_limit::<{ 1 << 18 }>()),
+        n if n <= 1 << 16 => with(body, c.with_limit::<{ 1 << 20 }>()),
+        n if n <= 1 << 18 => with(body, c.with_limit::<{ 1 << 22 }>()),
+        n if n <= 1 << 20 => with(body, c.with_limit::<{ 1 << 24 }>()),
+        n if n <= 1 << 22 => with(body, c.with_limit::<{ 1 << 26 }>()),
+        _ => with(body, c.with_limit::<MAX_DECODE_ALLOCATION>()),
     }
 }

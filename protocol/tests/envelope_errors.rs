@@ -92,6 +92,35 @@ fn encoder_refuses_oversized_messages() {
 }
 
 #[test]
+fn every_valid_message_size_decodes() {
+    // Decoded values occupy more memory than their encoding (varints become u64, a 1-byte
+    // length a String): an allocation limit at the body's own size refused a valid announcement
+    // of 36 shards. Every count up to 600 (and so every tier boundary up to 64 KiB) must pass.
+    for n in 1..=600u32 {
+        let shards = (0..n)
+            .map(|i| ShardInfo {
+                shard: ShardId::from_content_hash(&[(i % 251) as u8; 32]),
+                samples: 40 + i % 7,
+                content_hash: [(i % 13) as u8; 32],
+                episode: format!("robot-{}/ep-{i:06}-0123456789abcdef", i % 3),
+                bytes: 250_000 + u64::from(i),
+            })
+            .collect();
+        let msg = ShardAnnouncement {
+            worker: WorkerId::new("worker-1").unwrap(),
+            incarnation: 3,
+            seq: u64::from(n),
+            sample_config: [7; 32],
+            shards,
+        };
+        let bytes = encode(&msg).unwrap();
+        let back: ShardAnnouncement =
+            decode(&bytes).unwrap_or_else(|e| panic!("{n} shards ({} bytes) refused: {e}", bytes.len()));
+        assert_eq!(back, msg);
+    }
+}
+
+#[test]
 fn nested_lengths_cannot_allocate_beyond_the_body() {
     // A Chunk whose byte-vector length prefix claims 60 MiB inside a tiny body.
     let id = CheckpointId::from_sha256(&[9; 32]);
