@@ -19,6 +19,12 @@ export NAVIFLEET_ZENOHD
 
 cargo fmt --all --check
 cargo clippy --workspace --all-targets -- -D warnings
+# The claims experiment (ops/experiments/claims/run.sh) at a seconds scale, every step of it, so
+# the script cannot rot (before the tests, so that their summary is the run's last word); the full
+# run's report is docs/results.md.
+claims_out="$(mktemp -d)"
+OUT="$claims_out/claims" ./ops/experiments/claims/run.sh --tiny
+rm -rf "$claims_out"
 # Decoder fuzzing, bounded (protocol/tests/fuzz_decode.rs).
 export NAVIFLEET_FUZZ_SECS="${NAVIFLEET_FUZZ_SECS:-60}"
 cargo test --workspace

@@ -208,6 +208,9 @@ pub struct SamplerConfig {
     pub waypoint_index: usize,
     /// While the context queue is short: `repeat_first` (act at once) or `wait` (reference).
     pub context_fill: ContextFill,
+    /// Latch the goal only when the distance head also puts the goal node within this many
+    /// steps; unset: the reference (the goal node being closest is enough).
+    pub goal_stop_distance: Option<f64>,
 }
 
 impl Default for SamplerConfig {
@@ -221,6 +224,7 @@ impl Default for SamplerConfig {
             close_threshold: n.close_threshold,
             waypoint_index: n.waypoint_index,
             context_fill: n.context_fill,
+            goal_stop_distance: n.goal_stop_distance,
         }
     }
 }
@@ -332,6 +336,7 @@ impl AgentConfig {
             max_w: self.control.max_w,
             metric_scale_multiplier: 1.0,
             context_fill: s.context_fill,
+            goal_stop_distance: s.goal_stop_distance,
         }
     }
 

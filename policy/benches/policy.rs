@@ -125,7 +125,7 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
         let obs = images(b, f3, &cfg, &device);
         let goal = images(b, 3, &cfg, &device);
         let mask = Tensor::<1>::zeros([b], &device);
-        let opts = GenerateOptions { prior: PriorKind::Gaussian, steps: k, num_samples: n };
+        let opts = GenerateOptions::new(PriorKind::Gaussian, k, n);
         time(
             || {
                 if let Ok(ctx) = p.encode(obs.clone(), goal.clone(), mask.clone())

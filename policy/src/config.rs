@@ -126,20 +126,68 @@ pub struct BridgeConfig {
     pub clip_denoised: bool,
     /// Default number of sampling steps k (reference: 10).
     pub steps: usize,
-    /// ODE integrator.
+    /// The sampler that walks the σ grid (the reference: Heun with churn).
     pub sampler: SamplerKind,
     /// How σ is drawn in training.
     pub sigma_sampler: SigmaSampler,
+    /// The last nonzero σ of the sampling grid; `None` is `sigma_min` (the reference). A larger
+    /// value keeps a few-step sampler from collapsing onto the conditional mean: with k = 2 the
+    /// grid is [σ_max, this, 0], and the exact-denoiser tests show 0.1 keeps both modes of a
+    /// two-way choice where 0.002 returns their mean.
+    #[serde(default)]
+    pub sampler_sigma_min: Option<f64>,
 }
 
-/// The ODE integrator of the bridge sampler.
+/// How the bridge sampler moves from x_T to x_0 along the σ grid.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SamplerKind {
-    /// Heun (2nd order), with a final Euler step to σ = 0 — what the reference always runs.
+    /// Heun (2nd order) on the probability-flow ODE, with the reference's churn half-step and a
+    /// final Euler step to σ = 0 — what the reference always runs (3k − 1 network calls). Right
+    /// at k ≥ 7; noise at k ≤ 2 and too wide at k = 4 (`shared/reference/sampler`).
     Heun,
-    /// First-order Euler steps.
+    /// First-order Euler steps on the same ODE (with churn when the ratio is positive).
     Euler,
+    /// Bridge ancestral sampling, k network calls: x_s ~ q(x_s | x_t, x̂_0), the Brownian bridge
+    /// between (0, x̂_0) and (t², x_t). The bridge is Markov, so x_T drops out and a denoiser
+    /// that never sees x_T is enough. Keeps the mean and both modes of a choice at every k ≥ 4.
+    Ancestral,
+    /// DBIM (Zheng et al., "Diffusion Bridge Implicit Models", η = 0), k network calls: the first
+    /// step draws fresh "booting" noise, later steps reuse the implied noise deterministically.
+    Dbim,
+}
+
+impl SamplerKind {
+    /// Every kind, in the order reports list them.
+    pub const ALL: [SamplerKind; 4] = [Self::Heun, Self::Euler, Self::Ancestral, Self::Dbim];
+
+    /// The config/CLI name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Heun => "heun",
+            Self::Euler => "euler",
+            Self::Ancestral => "ancestral",
+            Self::Dbim => "dbim",
+        }
+    }
+}
+
+impl std::str::FromStr for SamplerKind {
+    type Err = PolicyError;
+    fn from_str(s: &str) -> Result<Self> {
+        Self::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| {
+            PolicyError::config(
+                "bridge.sampler",
+                format!("unknown sampler `{s}` (expected heun, euler, ancestral or dbim)"),
+            )
+        })
+    }
+}
+
+impl std::fmt::Display for SamplerKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 /// The training-time σ distribution.
@@ -153,6 +201,47 @@ pub enum SigmaSampler {
     },
     /// DDBM's `real-uniform`: σ ~ U[σ_min, σ_max).
     Continuous,
+    /// EDM's log-normal: ln σ ~ N(p_mean, p_std²), clamped to [σ_min, σ_max − 1e-4]. Puts the
+    /// training where the sampler decides the action's shape (σ ≲ 1), which the uniform choices
+    /// visit 10 % of the time or never.
+    LogNormal {
+        /// Mean of ln σ (EDM: −1.2).
+        p_mean: f64,
+        /// Standard deviation of ln σ (EDM: 1.2).
+        p_std: f64,
+    },
+    /// Exactly the σ values the configured sampler queries: k uniform in 1..=max_steps, then one
+    /// of that grid's k nonzero levels uniformly.
+    SamplerGrid {
+        /// Largest step count the policy will be sampled with.
+        max_steps: usize,
+    },
+    /// Log-normal, and with probability `grid_fraction` a σ of the sampler's grid instead. The
+    /// log-normal alone almost never reaches σ ≈ σ_max, where every sampler takes its first step
+    /// and a one- or two-step sampler takes its whole answer from.
+    LogNormalAndGrid {
+        /// Mean of ln σ.
+        p_mean: f64,
+        /// Standard deviation of ln σ.
+        p_std: f64,
+        /// Share of σ drawn from the sampler's grids.
+        grid_fraction: f64,
+        /// Largest step count the policy will be sampled with.
+        max_steps: usize,
+    },
+}
+
+impl SigmaSampler {
+    /// The short name used in reports.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Integers { .. } => "integers",
+            Self::Continuous => "continuous",
+            Self::LogNormal { .. } => "log_normal",
+            Self::SamplerGrid { .. } => "sampler_grid",
+            Self::LogNormalAndGrid { .. } => "log_normal_and_grid",
+        }
+    }
 }
 
 /// NoMaD's `DDPMScheduler(num_train_timesteps, squaredcos_cap_v2, clip_sample, epsilon)`.
@@ -273,6 +362,22 @@ pub struct LossConfig {
     pub alpha: f64,
     /// Upper bound of the distance labels; samples at or above it carry no action loss (reference: 20).
     pub max_dist_cat: usize,
+    /// Which samples the distance loss regresses.
+    #[serde(default)]
+    pub distance_mask: DistanceMask,
+}
+
+/// Which samples the distance head is regressed on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DistanceMask {
+    /// The reference: the MSE is reduced over the batch before the goal mask is applied, so
+    /// samples whose goal was masked (the distance is unobservable) are regressed too and pull
+    /// the head towards the label mean (spec §5).
+    #[default]
+    Reference,
+    /// Only samples whose goal the encoder saw carry distance loss.
+    GoalVisible,
 }
 
 impl PolicyConfig {
@@ -314,7 +419,7 @@ impl PolicyConfig {
                 },
             },
             action_stats: ActionStats::reference(),
-            loss: LossConfig { alpha: 1e-4, max_dist_cat: 20 },
+            loss: LossConfig { alpha: 1e-4, max_dist_cat: 20, distance_mask: DistanceMask::Reference },
         }
     }
 
@@ -340,6 +445,19 @@ impl PolicyConfig {
         c.prior.cvae.condition = CvaeCondition::Context;
         c.prior.cvae.hidden = 256;
         c.prior.cvae.latent_dim = 16;
+        // Chosen by measurement (docs/results.md): the one-call ancestral sampler on a grid that
+        // ends at σ = 0.1 is right at every k with an exact denoiser (bridge/exact_tests.rs);
+        // training σ is log-normal where the action's shape is decided, plus 20 % on the
+        // sampler's own grid (without it σ ≈ σ_max, the first step of every sampler and the
+        // whole answer at k ≤ 2, is never trained: held-out k = 2 action MSE 1.99 → 0.42, k = 4
+        // 0.51 → 0.45 at 600 steps); the distance head learns only from
+        // samples whose goal it can see, with a weight that lets it shape the encoder.
+        c.bridge.sampler = SamplerKind::Ancestral;
+        c.bridge.sampler_sigma_min = Some(0.1);
+        c.bridge.sigma_sampler =
+            SigmaSampler::LogNormalAndGrid { p_mean: -1.2, p_std: 1.2, grid_fraction: 0.2, max_steps: 10 };
+        c.loss.distance_mask = DistanceMask::GoalVisible;
+        c.loss.alpha = 0.01;
         c
     }
 
@@ -483,6 +601,7 @@ impl BridgeConfig {
             steps: 10,
             sampler: SamplerKind::Heun,
             sigma_sampler: SigmaSampler::Integers { num_timesteps: 10 },
+            sampler_sigma_min: None,
         }
     }
 
@@ -512,16 +631,52 @@ impl BridgeConfig {
         if self.steps == 0 || self.steps > 1000 {
             return Err(PolicyError::config("bridge.steps", "must be within 1..=1000"));
         }
-        if let SigmaSampler::Integers { num_timesteps } = self.sigma_sampler
-            && (num_timesteps < 2 || num_timesteps as f64 > self.sigma_max + 1.0)
+        match self.sigma_sampler {
+            SigmaSampler::Integers { num_timesteps }
+                if num_timesteps < 2 || num_timesteps as f64 > self.sigma_max + 1.0 =>
+            {
+                return Err(PolicyError::config(
+                    "bridge.sigma_sampler.num_timesteps",
+                    "must be at least 2 and at most sigma_max + 1",
+                ));
+            }
+            SigmaSampler::LogNormal { p_mean, p_std } if !log_normal_ok(p_mean, p_std) => {
+                return Err(PolicyError::config(
+                    "bridge.sigma_sampler",
+                    format!("log-normal needs a finite p_mean and a positive p_std, got {p_mean}, {p_std}"),
+                ));
+            }
+            SigmaSampler::SamplerGrid { max_steps } if max_steps == 0 || max_steps > 1000 => {
+                return Err(PolicyError::config("bridge.sigma_sampler.max_steps", "must be within 1..=1000"));
+            }
+            SigmaSampler::LogNormalAndGrid { p_mean, p_std, grid_fraction, max_steps }
+                if !log_normal_ok(p_mean, p_std)
+                    || !(0.0..=1.0).contains(&grid_fraction)
+                    || max_steps == 0
+                    || max_steps > 1000 =>
+            {
+                return Err(PolicyError::config(
+                    "bridge.sigma_sampler",
+                    "log_normal_and_grid needs a finite p_mean, a positive p_std, grid_fraction in [0, 1] and max_steps in 1..=1000",
+                ));
+            }
+            _ => {}
+        }
+        if let Some(last) = self.sampler_sigma_min
+            && !(last.is_finite() && last > 0.0 && last < self.sigma_max - 1e-4)
         {
             return Err(PolicyError::config(
-                "bridge.sigma_sampler.num_timesteps",
-                "must be at least 2 and at most sigma_max + 1",
+                "bridge.sampler_sigma_min",
+                format!("must be positive and below sigma_max - 1e-4, got {last}"),
             ));
         }
         Ok(())
     }
+}
+
+/// A usable log-normal: finite mean, finite positive standard deviation.
+fn log_normal_ok(p_mean: f64, p_std: f64) -> bool {
+    p_mean.is_finite() && p_std.is_finite() && p_std > 0.0
 }
 
 impl RulePriorConfig {

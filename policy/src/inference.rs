@@ -9,7 +9,7 @@ use burn::tensor::{Device, Tensor};
 use rand::Rng;
 
 use crate::bridge::{HostNoise, VeBridge, sampler};
-use crate::config::{Method, PolicyConfig, PriorKind};
+use crate::config::{Method, PolicyConfig, PriorKind, SamplerKind};
 use crate::ddpm::DdpmScheduler;
 use crate::error::{PolicyError, Result};
 use crate::model::{NaviBridge, cvae_condition};
@@ -52,6 +52,16 @@ pub struct GenerateOptions {
     pub steps: usize,
     /// Action chunks per context.
     pub num_samples: usize,
+    /// The bridge sampler to walk the grid with; `None` is the checkpoint's own
+    /// (`bridge.sampler`). Lets one checkpoint be compared across samplers.
+    pub sampler: Option<SamplerKind>,
+}
+
+impl GenerateOptions {
+    /// `num_samples` chunks with `steps` steps of the checkpoint's own sampler.
+    pub fn new(prior: PriorKind, steps: usize, num_samples: usize) -> Self {
+        Self { prior, steps, num_samples, sampler: None }
+    }
 }
 
 /// Generated action chunks.
@@ -184,7 +194,10 @@ impl Policy {
                 } else {
                     let cond = unet.precompute_cond(c);
                     let bridge = VeBridge::new(self.config.bridge.clone());
-                    let settings = bridge.sampler_settings(opts.steps);
+                    let mut settings = bridge.sampler_settings(opts.steps);
+                    if let Some(kind) = opts.sampler {
+                        settings = settings.with_kind(kind);
+                    }
                     let mut films = self.time_films.lock().map_err(|_| {
                         PolicyError::Unsupported("the noise-level cache was poisoned by a panic".to_string())
                     })?;

@@ -8,7 +8,9 @@
 //!   masked pooling → context vector c.
 //! - [`unet`]: `ConditionalUnet1D`, the denoiser F_θ, FiLM-conditioned on [noise level ‖ c].
 //! - [`heads`]: temporal-distance head and the rule prior's states head.
-//! - [`bridge`]: DDBM VE bridge — preconditioning, loss, σ grids, Heun/Euler sampler.
+//! - [`bridge`]: DDBM VE bridge — preconditioning, loss, σ distributions and grids, the reference
+//!   Heun sampler and the one-call-per-step ancestral and DBIM samplers.
+//! - [`diagnostics`]: held-out denoising error at the noise levels a sampler queries.
 //! - [`ddpm`]: the NoMaD DDPM baseline scheduler.
 //! - [`prior`]: Gaussian, rule-based and CVAE priors producing x_T.
 //! - [`model`]: `NaviBridge`, the four-child network parallel to the official state dict.
@@ -28,6 +30,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod ddpm;
 pub mod device;
+pub mod diagnostics;
 pub mod encoder;
 pub mod error;
 pub mod heads;
@@ -40,7 +43,7 @@ pub mod processor;
 pub mod unet;
 
 pub use actions::ActionStats;
-pub use config::{Method, PolicyConfig, PriorKind};
+pub use config::{Method, PolicyConfig, PriorKind, SamplerKind};
 pub use error::{PolicyError, Result};
 pub use inference::{EncodedContext, GenerateOptions, Generated, Policy};
 pub use model::NaviBridge;

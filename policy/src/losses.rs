@@ -8,7 +8,7 @@ use burn::tensor::Tensor;
 use rand::Rng;
 
 use crate::bridge::VeBridge;
-use crate::config::{CvaeCondition, Method, PolicyConfig, PriorKind};
+use crate::config::{CvaeCondition, DistanceMask, Method, PolicyConfig, PriorKind};
 use crate::ddpm::DdpmScheduler;
 use crate::error::{PolicyError, Result};
 use crate::model::{NaviBridge, cvae_condition};
@@ -49,10 +49,7 @@ pub fn training_loss(
     let goal_mask = Tensor::<1>::from_floats(mask.as_slice(), &device);
     let c = model.vision_encoder.try_forward(batch.obs.clone(), batch.goal.clone(), goal_mask.clone())?;
 
-    // Distance: the reference reduces the MSE first, so the mask only rescales (spec §5).
-    let dist_mse = (model.distance(c.clone()) - batch.distance.clone()).powi_scalar(2).mean();
-    let unmasked = (goal_mask.ones_like() - goal_mask).mean();
-    let l_dist = dist_mse * unmasked.clone() / (unmasked + 0.01);
+    let l_dist = distance_loss(config.loss.distance_mask, model.distance(c.clone()), batch.distance.clone(), goal_mask);
 
     let naction = config.action_stats.normalize(batch.actions.clone());
     let mut states_loss = None;
@@ -108,6 +105,27 @@ pub fn training_loss(
     Ok(LossTerms { distance: scalar(&l_dist), action: scalar(&l_action), states, total })
 }
 
+/// The distance loss of one batch.
+///
+/// - `Reference`: the MSE is reduced first, so the goal mask only rescales it by m/(m + 0.01)
+///   (spec §5) and goal-masked samples, whose distance the encoder cannot see, are regressed too.
+/// - `GoalVisible`: `Σ_b (1 − mask_b)(d̂_b − d_b)² / (Σ_b (1 − mask_b) + 0.01)`, only the samples
+///   whose goal was used.
+///
+/// # Shapes
+/// - `predicted`, `labels`, `goal_mask`: `[B]` (goal_mask 1 = goal masked)
+pub fn distance_loss(mode: DistanceMask, predicted: Tensor<1>, labels: Tensor<1>, goal_mask: Tensor<1>) -> Tensor<1> {
+    let visible = goal_mask.ones_like() - goal_mask;
+    let se = (predicted - labels).powi_scalar(2);
+    match mode {
+        DistanceMask::Reference => {
+            let unmasked = visible.mean();
+            se.mean() * unmasked.clone() / (unmasked + 0.01)
+        }
+        DistanceMask::GoalVisible => (se * visible.clone()).sum() / (visible.sum() + 0.01),
+    }
+}
+
 /// The CVAE pre-training loss on a batch (spec §4.3): `rec + β·KL`. With `Context` conditioning
 /// the condition is the goal-masked context vector of `encoder_model`, without gradient into it.
 pub fn cvae_loss(
@@ -141,4 +159,31 @@ pub fn cvae_loss(
 
 fn scalar(t: &Tensor<1>) -> f32 {
     t.clone().detach().into_scalar::<f32>()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Device;
+
+    fn t(v: &[f32]) -> Tensor<1> {
+        Tensor::<1>::from_floats(v, &Device::flex())
+    }
+
+    #[test]
+    fn the_reference_distance_loss_regresses_masked_samples_too() {
+        // Sample 1's goal is masked; its error still counts (the mean over both, rescaled).
+        let l = distance_loss(DistanceMask::Reference, t(&[1.0, 10.0]), t(&[1.0, 0.0]), t(&[0.0, 1.0]));
+        let want = 50.0 * 0.5 / 0.51;
+        assert!((l.into_scalar::<f32>() - want).abs() < 1e-4);
+    }
+
+    #[test]
+    fn the_goal_visible_distance_loss_ignores_masked_samples() {
+        let l = distance_loss(DistanceMask::GoalVisible, t(&[3.0, 10.0]), t(&[1.0, 0.0]), t(&[0.0, 1.0]));
+        assert!((l.into_scalar::<f32>() - 4.0 / 1.01).abs() < 1e-4);
+        // Every goal masked: no distance loss at all.
+        let l = distance_loss(DistanceMask::GoalVisible, t(&[3.0, 10.0]), t(&[1.0, 0.0]), t(&[1.0, 1.0]));
+        assert_eq!(l.into_scalar::<f32>(), 0.0);
+    }
 }

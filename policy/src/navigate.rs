@@ -54,8 +54,12 @@ pub enum ContextFill {
     Wait,
 }
 
-/// Settings of the navigation loop; the defaults are the reference's (`navigate.py` arguments,
-/// NaviBridger's `robot.yaml`), so a robot or an evaluation changes only what it means to change.
+/// Settings of the navigation loop. The defaults are the reference's (`navigate.py` arguments,
+/// NaviBridger's `robot.yaml`), so a robot or an evaluation changes only what it means to change,
+/// with one exception: the goal latch also asks the distance head to agree
+/// (`goal_stop_distance = 1`), which doubled the demo policy's success on unseen routes (3 → 6 of
+/// 16) by no longer stopping robots a few nodes short of the goal. [`NavigatorConfig::reference`]
+/// is the reference exactly.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct NavigatorConfig {
@@ -82,6 +86,11 @@ pub struct NavigatorConfig {
     pub metric_scale_multiplier: f64,
     /// What happens while the context queue is short.
     pub context_fill: ContextFill,
+    /// Latch the goal only when the goal node is the closest one *and* its predicted temporal
+    /// distance is at most this; `None` is the reference (the goal node being closest is enough).
+    /// With an imperfect distance head the goal node is often the argmin of a window a few nodes
+    /// short of it, and the reference then stops the robot for good before the goal.
+    pub goal_stop_distance: Option<f64>,
 }
 
 impl Default for NavigatorConfig {
@@ -98,7 +107,15 @@ impl Default for NavigatorConfig {
             max_w: 0.4,
             metric_scale_multiplier: 1.0,
             context_fill: ContextFill::RepeatFirst,
+            goal_stop_distance: Some(1.0),
         }
+    }
+}
+
+impl NavigatorConfig {
+    /// `navigate.py` exactly: the goal latches as soon as the goal node is the closest one.
+    pub fn reference() -> Self {
+        Self { goal_stop_distance: None, ..Self::default() }
     }
 }
 
@@ -117,6 +134,11 @@ impl NavigatorConfig {
         }
         if !self.close_threshold.is_finite() {
             return Err(PolicyError::config("navigator.close_threshold", "must be finite"));
+        }
+        if let Some(d) = self.goal_stop_distance
+            && !d.is_finite()
+        {
+            return Err(PolicyError::config("navigator.goal_stop_distance", "must be finite"));
         }
         if self.num_samples == 0 || self.num_samples > 1024 {
             return Err(PolicyError::config("navigator.num_samples", "must be within 1..=1024"));
@@ -274,6 +296,8 @@ pub struct TopoNavigator {
     closest_node: usize,
     goal_node: usize,
     reached_goal: bool,
+    /// The distance head's last prediction for the goal node, when it was in the window.
+    goal_distance: Option<f32>,
 }
 
 impl TopoNavigator {
@@ -316,6 +340,7 @@ impl TopoNavigator {
             context: VecDeque::with_capacity(capacity),
             closest_node: 0,
             reached_goal: false,
+            goal_distance: None,
         })
     }
 
@@ -383,20 +408,89 @@ impl TopoNavigator {
     /// One control step with the newest camera frame (model-sized RGB8 HWC). `rng` drives the
     /// prior and the sampler's churn noise; a seeded rng makes the whole loop reproducible.
     pub fn step(&mut self, frame_hwc: &[u8], rng: &mut impl Rng) -> Result<NavStep> {
+        if !self.push_frame(frame_hwc)? {
+            return Ok(self.idle_step());
+        }
+        let started = Instant::now();
+        let obs = self.context_tensor()?;
+        let (loc, c) = self.localize_window(&obs)?;
+        let ctx = EncodedContext { c: c.narrow(0, loc.subgoal_row, 1), obs };
+        self.act(ctx, loc.subgoal, started, rng)
+    }
+
+    /// One control step like [`step`](Self::step), but with the localisation given instead of
+    /// learned: the navigator is placed at `closest` (clamped to the goal) and conditions the
+    /// action on the next node (the goal at the end), without running the distance head. This is
+    /// the evaluation's true-localisation oracle: fed the map node closest to the exact pose, it
+    /// tests the action generator alone. The goal latch and the context queue behave as in `step`.
+    pub fn step_at_node(&mut self, frame_hwc: &[u8], closest: usize, rng: &mut impl Rng) -> Result<NavStep> {
+        if !self.push_frame(frame_hwc)? {
+            return Ok(self.idle_step());
+        }
+        let started = Instant::now();
+        let obs = self.context_tensor()?;
+        self.closest_node = closest.min(self.goal_node);
+        self.goal_distance = None;
+        let subgoal = (self.closest_node + 1).min(self.goal_node);
+        let device = self.policy.device();
+        let goal = images_to_tensor(&self.nodes[subgoal], 1, 1, self.hw, &device)?;
+        let encoded = self.policy.encode(obs.clone(), goal, Tensor::<1>::zeros([1], &device))?;
+        let ctx = EncodedContext { c: encoded.c, obs };
+        self.act(ctx, subgoal, started, rng)
+    }
+
+    /// Whether the goal is reached now: the goal node is the closest one and, with
+    /// `goal_stop_distance`, the distance head also puts it within that many steps (without a
+    /// learned distance — the true-localisation oracle — the node alone decides).
+    fn goal_latched(&self) -> bool {
+        let at_goal = self.closest_node == self.goal_node;
+        match (self.cfg.goal_stop_distance, self.goal_distance) {
+            (Some(limit), Some(d)) => at_goal && f64::from(d) <= limit,
+            _ => at_goal,
+        }
+    }
+
+    /// The localisation half of [`step`](Self::step): pushes the frame, runs the distance head
+    /// over the candidate window and updates the closest node and the goal latch exactly as
+    /// `step` would, but generates no action (the command is a stop, `samples` empty). The
+    /// evaluation's expert-actions oracle uses it: the sub-goal still comes from the learned
+    /// localisation, the action from the simulator's expert.
+    pub fn localize_step(&mut self, frame_hwc: &[u8]) -> Result<NavStep> {
+        if !self.push_frame(frame_hwc)? {
+            return Ok(self.idle_step());
+        }
+        let started = Instant::now();
+        let obs = self.context_tensor()?;
+        let (loc, _) = self.localize_window(&obs)?;
+        self.reached_goal = self.goal_latched();
+        Ok(NavStep {
+            command: VelocityCommand::default(),
+            closest_node: self.closest_node,
+            subgoal_node: loc.subgoal,
+            reached_goal: self.reached_goal,
+            waypoint: [0.0; 2],
+            samples: Vec::new(),
+            inferred: true,
+            inference_time: started.elapsed(),
+        })
+    }
+
+    /// Pushes a frame into the context queue; whether this step infers (false while the goal
+    /// latch holds or while waiting for context).
+    fn push_frame(&mut self, frame_hwc: &[u8]) -> Result<bool> {
         let frame = hwc_to_chw(frame_hwc, self.hw)?;
         let frames = self.policy.config().num_frames();
         if self.context.len() == frames {
             self.context.pop_front();
         }
         self.context.push_back(frame);
-        if self.reached_goal || (self.cfg.context_fill == ContextFill::Wait && self.context.len() < frames) {
-            return Ok(self.idle_step());
-        }
-        let started = Instant::now();
-        let device = self.policy.device();
-        let [h, w] = self.hw;
+        Ok(!(self.reached_goal || (self.cfg.context_fill == ContextFill::Wait && self.context.len() < frames)))
+    }
 
-        // Context, oldest first, padded at the front with the oldest frame.
+    /// The context, oldest first, padded at the front with the oldest frame, as `[1, 3·F, H, W]`.
+    fn context_tensor(&self) -> Result<Tensor<4>> {
+        let frames = self.policy.config().num_frames();
+        let [h, w] = self.hw;
         let pad = frames - self.context.len();
         let mut obs_px = Vec::with_capacity(frames * 3 * h * w);
         for _ in 0..pad {
@@ -405,8 +499,15 @@ impl TopoNavigator {
         for f in &self.context {
             obs_px.extend_from_slice(f);
         }
-        let obs = images_to_tensor(&obs_px, 1, frames, self.hw, &device)?;
+        images_to_tensor(&obs_px, 1, frames, self.hw, &self.policy.device())
+    }
 
+    /// Encodes (context, candidate) for the window around the closest node, runs the distance
+    /// head and moves the closest node; returns the localisation and the window's context vectors.
+    fn localize_window(&mut self, obs: &Tensor<4>) -> Result<(Localization, Tensor<2>)> {
+        let device = self.policy.device();
+        let frames = self.policy.config().num_frames();
+        let [h, w] = self.hw;
         let (start, end) = candidate_window(self.closest_node, self.goal_node, self.cfg.radius);
         let k = end - start + 1;
         let cand_px: Vec<u8> = self.nodes[start..=end].concat();
@@ -416,9 +517,14 @@ impl TopoNavigator {
         let dists = read_f32(self.policy.model().distance(encoded.c.clone()).into_data())?;
         let loc = localize(start, &dists, self.cfg.close_threshold)?;
         self.closest_node = loc.closest;
+        self.goal_distance = (end == self.goal_node).then(|| dists[end - start]);
+        Ok((loc, encoded.c))
+    }
 
-        let ctx = EncodedContext { c: encoded.c.narrow(0, loc.subgoal_row, 1), obs };
-        let opts = GenerateOptions { prior: self.prior, steps: self.cfg.steps, num_samples: self.cfg.num_samples };
+    /// Generates the chunks from `ctx` (one row: the sub-goal's context), follows sample 0's
+    /// waypoint with the PD controller and latches the goal.
+    fn act(&mut self, ctx: EncodedContext, subgoal: usize, started: Instant, rng: &mut impl Rng) -> Result<NavStep> {
+        let opts = GenerateOptions::new(self.prior, self.cfg.steps, self.cfg.num_samples);
         let generated = self.policy.generate(&ctx, &opts, rng)?;
         let t = self.policy.config().len_traj_pred;
         let raw = read_f32(generated.waypoints.into_data())?;
@@ -448,7 +554,7 @@ impl TopoNavigator {
                     .collect()
             })
             .collect();
-        self.reached_goal = self.closest_node == self.goal_node;
+        self.reached_goal = self.goal_latched();
         let command = if self.reached_goal { VelocityCommand::default() } else { self.pd.command(waypoint) };
         if !(command.v.is_finite() && command.w.is_finite()) {
             return Err(PolicyError::Unsupported(format!(
@@ -458,7 +564,7 @@ impl TopoNavigator {
         Ok(NavStep {
             command,
             closest_node: self.closest_node,
-            subgoal_node: loc.subgoal,
+            subgoal_node: subgoal,
             reached_goal: self.reached_goal,
             waypoint,
             samples,
@@ -528,9 +634,13 @@ mod tests {
 
     #[test]
     fn defaults_are_the_reference_and_validate() {
-        let c = NavigatorConfig::default();
+        let c = NavigatorConfig::reference();
         c.validate().unwrap();
         assert_eq!((c.radius, c.waypoint_index, c.num_samples, c.steps), (4, 2, 8, 10));
+        assert_eq!(c.goal_stop_distance, None);
+        // The product default differs from the reference only in the goal latch's confirmation.
+        assert_eq!(NavigatorConfig { goal_stop_distance: None, ..NavigatorConfig::default() }, c);
+        assert_eq!(NavigatorConfig::default().goal_stop_distance, Some(1.0));
         assert!(close(c.close_threshold, 3.0) && close(c.max_v, 0.3) && close(c.max_w, 0.4));
         assert!(close(c.metric_scale(), 0.075), "{}", c.metric_scale());
         let demo = NavigatorConfig { metric_scale_multiplier: 3.0, ..c.clone() };
@@ -707,13 +817,43 @@ mod tests {
     }
 
     #[test]
+    fn the_goal_latch_can_require_the_distance_head_to_agree() {
+        let policy = small_policy();
+        let [w, h] = policy.config().image_size;
+        let img = image(1, [h, w]);
+        let mut rng = StdRng::seed_from_u64(0);
+        // A one-node map: the goal node is always the closest one. What the random head predicts
+        // for it decides the latch once a confirmation distance is set.
+        let base = NavigatorConfig { num_samples: 1, steps: 0, ..NavigatorConfig::reference() };
+        let mut probe = TopoNavigator::new(policy.clone(), &[&img], base.clone()).unwrap();
+        assert!(probe.step(&img, &mut rng).unwrap().reached_goal, "the reference latches on the node alone");
+        let d = f64::from(probe.goal_distance.unwrap());
+        let strict = NavigatorConfig { goal_stop_distance: Some(d - 1.0), ..base.clone() };
+        let mut nav = TopoNavigator::new(policy.clone(), &[&img], strict).unwrap();
+        for _ in 0..3 {
+            let s = nav.step(&img, &mut rng).unwrap();
+            assert!(s.inferred && !s.reached_goal, "predicted {d} is beyond the confirmation distance");
+        }
+        let lenient = NavigatorConfig { goal_stop_distance: Some(d + 1.0), ..base.clone() };
+        let mut nav = TopoNavigator::new(policy.clone(), &[&img], lenient).unwrap();
+        assert!(nav.step(&img, &mut rng).unwrap().reached_goal);
+        let bad = NavigatorConfig { goal_stop_distance: Some(f64::NAN), ..base };
+        assert!(TopoNavigator::new(policy, &[&img], bad).is_err());
+    }
+
+    #[test]
     fn waiting_goal_latch_and_bad_input() {
         let policy = small_policy();
         let [w, h] = policy.config().image_size;
         let img = image(1, [h, w]);
         let mut rng = StdRng::seed_from_u64(0);
         // A one-node map: the robot is at the goal on its first inference and stays stopped.
-        let cfg = NavigatorConfig { num_samples: 1, steps: 0, context_fill: ContextFill::Wait, ..Default::default() };
+        let cfg = NavigatorConfig {
+            num_samples: 1,
+            steps: 0,
+            context_fill: ContextFill::Wait,
+            ..NavigatorConfig::reference()
+        };
         let mut nav = TopoNavigator::new(policy.clone(), &[&img], cfg.clone()).unwrap();
         for _ in 0..3 {
             let s = nav.step(&img, &mut rng).unwrap();
@@ -739,6 +879,57 @@ mod tests {
         assert!(TopoNavigator::new(policy.clone(), &[&img], cvae).unwrap_err().to_string().contains("no CVAE"));
         let far = NavigatorConfig { waypoint_index: 8, ..cfg };
         assert!(TopoNavigator::new(policy, &[&img], far).is_err());
+    }
+
+    /// The oracle hooks: `localize_step` localises exactly as `step` does (same frames, same
+    /// closest and sub-goal nodes) without generating; `step_at_node` takes the node it is given,
+    /// heads for the next one and latches the goal there.
+    #[test]
+    fn oracle_hooks_localise_like_step_or_take_the_given_node() {
+        let policy = small_policy();
+        let [w, h] = policy.config().image_size;
+        let map: Vec<Vec<u8>> = (0..20).map(|i| image(i, [h, w])).collect();
+        let refs: Vec<&[u8]> = map.iter().map(Vec::as_slice).collect();
+        let cfg = NavigatorConfig { num_samples: 2, steps: 1, ..NavigatorConfig::default() };
+        let mut full = TopoNavigator::new(policy.clone(), &refs, cfg.clone()).unwrap();
+        let mut loc_only = TopoNavigator::new(policy.clone(), &refs, cfg.clone()).unwrap();
+        let mut rng = StdRng::seed_from_u64(1);
+        for i in 0..3 {
+            let frame = image(70 + i, [h, w]);
+            let a = full.step(&frame, &mut rng).unwrap();
+            let b = loc_only.localize_step(&frame).unwrap();
+            assert_eq!(
+                (a.closest_node, a.subgoal_node, a.reached_goal),
+                (b.closest_node, b.subgoal_node, b.reached_goal)
+            );
+            assert!(b.inferred && b.samples.is_empty() && b.command == VelocityCommand::default());
+            assert_eq!(loc_only.closest_node(), a.closest_node);
+        }
+
+        let mut oracle = TopoNavigator::new(policy.clone(), &refs, cfg.clone()).unwrap();
+        let run = |nav: &mut TopoNavigator, node: usize, seed: u64| {
+            nav.step_at_node(&image(80, [h, w]), node, &mut StdRng::seed_from_u64(seed)).unwrap()
+        };
+        let s = run(&mut oracle, 7, 2);
+        assert!(s.inferred && !s.reached_goal);
+        assert_eq!((s.closest_node, s.subgoal_node, oracle.closest_node()), (7, 8, 7));
+        assert_eq!(s.samples.len(), 2);
+        assert!((0.0..=0.3).contains(&s.command.v) && s.command.w.abs() <= 0.4);
+        // Deterministic in the rng, like `step`.
+        let again = run(&mut TopoNavigator::new(policy.clone(), &refs, cfg.clone()).unwrap(), 7, 2);
+        assert_eq!((again.command, again.samples), (s.command, s.samples.clone()));
+        // Any node may be given (the truth can jump past the window); past the goal is the goal,
+        // where the navigator stops for good.
+        let s = run(&mut oracle, 18, 3);
+        assert_eq!((s.closest_node, s.subgoal_node), (18, 19));
+        let s = run(&mut oracle, 40, 3);
+        assert!(s.reached_goal && s.command == VelocityCommand::default());
+        assert_eq!((s.closest_node, s.subgoal_node), (19, 19));
+        assert!(!run(&mut oracle, 3, 3).inferred, "the goal latch holds");
+        // Wrong frame sizes are typed errors here too.
+        let mut fresh = TopoNavigator::new(policy, &refs, cfg).unwrap();
+        assert!(matches!(fresh.step_at_node(&[0; 3], 0, &mut rng), Err(PolicyError::Shape { .. })));
+        assert!(matches!(fresh.localize_step(&[0; 3]), Err(PolicyError::Shape { .. })));
     }
 
     #[test]

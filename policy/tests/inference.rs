@@ -31,7 +31,7 @@ fn values(t: Tensor<3>) -> Vec<f32> {
 }
 
 fn opts(prior: PriorKind, steps: usize, num_samples: usize) -> GenerateOptions {
-    GenerateOptions { prior, steps, num_samples }
+    GenerateOptions::new(prior, steps, num_samples)
 }
 
 #[test]
@@ -42,7 +42,9 @@ fn shapes_clamping_and_determinism() {
     let a = p.generate(&ctx, &o, &mut StdRng::seed_from_u64(1)).unwrap();
     assert_eq!(a.ndeltas.dims(), [6, 8, 2]);
     assert_eq!(a.waypoints.dims(), [6, 8, 2]);
-    assert_eq!(a.nfe, 11);
+    assert_eq!(a.nfe, 4, "the small preset's ancestral sampler: one network call per step");
+    let heun = GenerateOptions { sampler: Some(navifleet_policy::SamplerKind::Heun), ..o };
+    assert_eq!(p.generate(&ctx, &heun, &mut StdRng::seed_from_u64(1)).unwrap().nfe, 11, "the reference: 3k - 1");
     let nd = values(a.ndeltas);
     assert!(nd.iter().all(|v| v.is_finite() && (-1.0..=1.0).contains(v)));
     let b = p.generate(&ctx, &o, &mut StdRng::seed_from_u64(1)).unwrap();

@@ -136,10 +136,11 @@ kinds! {
     LeaseDone = 0x0107, Control;
     /// A lease could not be completed.
     LeaseFailed = 0x0108, Control;
-    /// An evaluation job, trainer → worker.
-    EvalJob = 0x0201, Document;
-    /// Per-episode evaluation metrics, worker → trainer.
-    EvalResult = 0x0202, Control;
+    /// An evaluation job, trainer → worker (since it carries an oracle; was 0x0201).
+    EvalJob = 0x0203, Document;
+    /// Per-episode evaluation metrics, worker → trainer (since they carry the failure class and
+    /// the localisation error; was 0x0202).
+    EvalResult = 0x0204, Control;
     /// A signed checkpoint manifest.
     CheckpointManifest = 0x0301, Document;
     /// A new checkpoint is available.
@@ -164,9 +165,23 @@ kinds! {
     RolloutReply = 0x0502, Document;
 }
 
+/// Codes of kinds whose layout changed: a reader reports them as unknown, and no kind may take
+/// them again, so a peer on the old layout is refused with `UnknownKind` instead of misread.
+/// `0x0201` / `0x0202`: `EvalJob` / `EvalResult` before the oracle and failure-class fields.
+pub const RETIRED_CODES: &[u16] = &[0x0201, 0x0202];
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn retired_codes_stay_unknown() {
+        for code in RETIRED_CODES {
+            assert_eq!(Kind::from_code(*code), None, "0x{code:04x} is retired");
+        }
+        assert_eq!(Kind::from_code(0x0203), Some(Kind::EvalJob));
+        assert_eq!(Kind::from_code(0x0204), Some(Kind::EvalResult));
+    }
 
     #[test]
     fn codes_round_trip_and_are_unique() {

@@ -62,7 +62,7 @@ pub use envelope::{HEADER_LEN, Header, MAGIC, PROTOCOL_VERSION, decode, encode, 
 pub use error::{Error, Result};
 pub use ids::{CheckpointId, Deployment, EpisodeId, RobotId, RolloutId, ShardId, WorkerId};
 pub use keys::Keys;
-pub use kind::{AnyMessage, Kind, Message, SizeClass, Validate, decode_any};
+pub use kind::{AnyMessage, Kind, Message, RETIRED_CODES, SizeClass, Validate, decode_any};
 pub use messages::*;
 pub use network::{Mode, NetworkConfig, Role, open_session, zenoh_config};
 pub use traffic::{TrafficClass, TrafficSettings};

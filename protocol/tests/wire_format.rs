@@ -407,6 +407,15 @@ fn byte_arrays_vectors_and_floats() {
         inference_ms: 0.0,
         trace: vec![[1.0, 2.0], [3.0, 4.0]],
         error: None,
+        oracle: EvalOracle::TrueLocalisation,
+        outcome: OutcomeClass::Collision,
+        localization: LocalizationStats {
+            ticks: 300,
+            mean_abs_nodes: 0.25,
+            max_abs_nodes: 3,
+            off_fraction: 0.5,
+            late_off_fraction: 1.0,
+        },
     };
     let b = body(&result);
     let mut tail = vec![2u8];
@@ -414,6 +423,13 @@ fn byte_arrays_vectors_and_floats() {
         tail.extend_from_slice(&v.to_le_bytes());
     }
     tail.push(0); // error: None
+    tail.push(1); // oracle: EvalOracle::TrueLocalisation is variant 1
+    tail.push(3); // outcome: OutcomeClass::Collision is variant 3
+    tail.extend_from_slice(&[0xfb, 0x2c, 0x01]); // localization.ticks 300: varint marker 251 + u16
+    tail.extend_from_slice(&0.25f32.to_le_bytes());
+    tail.push(3); // max_abs_nodes
+    tail.extend_from_slice(&0.5f32.to_le_bytes());
+    tail.extend_from_slice(&1.0f32.to_le_bytes());
     assert_eq!(&b[b.len() - tail.len()..], &tail[..]);
     assert!(b.windows(4).any(|w| w == 0.5f32.to_le_bytes()), "path_length_m as 4 LE bytes");
     assert!(b.contains(&2), "WirePrior::Cvae is variant 2");

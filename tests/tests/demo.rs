@@ -69,6 +69,10 @@ fn the_demo_runs_the_whole_loop_and_reports_it() {
             "24",
             "--k",
             "2",
+            // A 6-step policy reaches nothing; the default gate would (rightly) roll it back.
+            // This test is about the machinery, so it gates on nothing but a finite run.
+            "--gate",
+            "collisions<=100",
         ],
     );
     let all = text(&o);

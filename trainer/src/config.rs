@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use navifleet_dataset::SampleConfig;
-use navifleet_policy::{Method, PolicyConfig, PriorKind};
+use navifleet_policy::config::{DistanceMask, SigmaSampler};
+use navifleet_policy::{Method, PolicyConfig, PriorKind, SamplerKind};
 use navifleet_protocol::NetworkConfig;
 use serde::{Deserialize, Serialize};
 
@@ -41,6 +42,8 @@ pub struct TrainerConfig {
     pub checkpoint: CheckpointConfig,
     /// Periodic evaluation on workers.
     pub eval: EvalConfig,
+    /// Held-out diagnostics during training (where the policy loses, per step).
+    pub diagnostics: DiagnosticsConfig,
     /// Fleet episodes: where ingest stores them, how fine-tuning mixes and selects them.
     pub fleet: FleetConfig,
     /// Staged rollouts to robot groups: defaults of `rollout start`, stage timeout, state file.
@@ -77,13 +80,35 @@ pub struct ModelConfig {
     pub method: Method,
     /// Prior of the bridge: `gaussian`, `rule` or `cvae`.
     pub prior: PriorKind,
-    /// A full `PolicyConfig` JSON file used instead of the preset (method and prior still apply).
+    /// A full `PolicyConfig` JSON file used instead of the preset (method, prior and the
+    /// overrides below still apply).
     pub config_file: Option<PathBuf>,
+    /// Overrides `bridge.sampler`: `heun` (the reference), `euler`, `ancestral`, `dbim`.
+    pub sampler: Option<SamplerKind>,
+    /// Overrides `bridge.sampler_sigma_min`, the last nonzero σ of the sampling grid.
+    pub sampler_sigma_min: Option<f64>,
+    /// Overrides the training σ distribution (`bridge.sigma_sampler`), e.g.
+    /// `{ kind = "log_normal", p_mean = -1.2, p_std = 1.2 }`.
+    pub sigma_sampler: Option<SigmaSampler>,
+    /// Overrides the distance-loss weight α (`loss.alpha`).
+    pub alpha: Option<f64>,
+    /// Overrides which samples the distance loss regresses (`reference`, `goal_visible`).
+    pub distance_mask: Option<DistanceMask>,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        Self { preset: "small".into(), method: Method::Bridge, prior: PriorKind::Gaussian, config_file: None }
+        Self {
+            preset: "small".into(),
+            method: Method::Bridge,
+            prior: PriorKind::Gaussian,
+            config_file: None,
+            sampler: None,
+            sampler_sigma_min: None,
+            sigma_sampler: None,
+            alpha: None,
+            distance_mask: None,
+        }
     }
 }
 
@@ -99,6 +124,21 @@ impl ModelConfig {
         };
         cfg.method = self.method;
         cfg.prior.kind = self.prior;
+        if let Some(k) = self.sampler {
+            cfg.bridge.sampler = k;
+        }
+        if let Some(s) = self.sampler_sigma_min {
+            cfg.bridge.sampler_sigma_min = Some(s);
+        }
+        if let Some(s) = self.sigma_sampler {
+            cfg.bridge.sigma_sampler = s;
+        }
+        if let Some(a) = self.alpha {
+            cfg.loss.alpha = a;
+        }
+        if let Some(m) = self.distance_mask {
+            cfg.loss.distance_mask = m;
+        }
         cfg.validate()?;
         Ok(cfg)
     }
@@ -282,6 +322,31 @@ impl Default for FleetConfig {
     }
 }
 
+/// `[diagnostics]`: every `every_steps` policy steps (and at the end), the weights as they would be
+/// published are measured on held-out episodes ([`crate::offline`]): action error, the denoising
+/// error at the σ values the sampler queries, the distance head against the predict-the-mean
+/// baseline. Written to `diagnostics.jsonl` / `diagnostics.csv` and plotted under `plots/`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DiagnosticsConfig {
+    /// Held-out episode folders (local files; none: diagnostics off).
+    pub data: Vec<PathBuf>,
+    /// Policy steps between two measurements (0: only at the end).
+    pub every_steps: u64,
+    /// Held-out samples with an expert action per measurement.
+    pub max_samples: usize,
+    /// Sampler steps k of the action error.
+    pub k: Vec<usize>,
+    /// Action chunks per observation (N of the minimum-over-N error).
+    pub num_samples: usize,
+}
+
+impl Default for DiagnosticsConfig {
+    fn default() -> Self {
+        Self { data: Vec::new(), every_steps: 100, max_samples: 128, k: vec![10, 4, 2], num_samples: 4 }
+    }
+}
+
 /// `[eval]`: what an evaluation runs (the paper's Table 1/3 protocol on the built-in simulator).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -304,6 +369,11 @@ pub struct EvalConfig {
     pub k: Vec<u32>,
     /// Also run the prior alone (k = 0, the paper's "source" row).
     pub source: bool,
+    /// Oracle evaluations beside the normal one, to tell which part of the policy fails:
+    /// `true_localisation` (the policy's actions from the map node nearest the exact pose: tests
+    /// the action generator) and `expert_actions` (the learned localisation, the simulator's
+    /// expert driving to its sub-goal: tests the distance head). Empty: the policy alone.
+    pub oracle: Vec<navifleet_protocol::EvalOracle>,
     /// Candidate chunks per control step.
     pub num_samples: u32,
     /// Control-step cap per episode.
@@ -333,6 +403,7 @@ impl Default for EvalConfig {
             first_seed: 0,
             k: vec![10],
             source: false,
+            oracle: Vec::new(),
             num_samples: 8,
             max_steps: 600,
             sim_config: None,
@@ -359,6 +430,7 @@ impl TrainerConfig {
         rebase(&mut cfg.checkpoint.key);
         cfg.checkpoint.store.iter_mut().for_each(rebase);
         cfg.data.local.iter_mut().for_each(rebase);
+        cfg.diagnostics.data.iter_mut().for_each(rebase);
         cfg.eval.sim_config.iter_mut().for_each(rebase);
         cfg.model.config_file.iter_mut().for_each(rebase);
         rebase(&mut cfg.fleet.episodes_dir);
@@ -398,6 +470,15 @@ impl TrainerConfig {
             bail!("run.name {:?} must be a plain folder name", self.run.name);
         }
         self.run.device.parse::<navifleet_policy::device::DeviceSpec>()?;
+        let d = &self.diagnostics;
+        if !d.data.is_empty() {
+            if d.k.is_empty() || d.k.iter().any(|k| *k == 0 || *k > 1000) {
+                bail!("diagnostics.k must list step counts within 1..=1000");
+            }
+            if d.num_samples == 0 || d.num_samples > 256 || d.max_samples == 0 || d.max_samples > 100_000 {
+                bail!("diagnostics.num_samples must be within 1..=256 and max_samples within 1..=100000");
+            }
+        }
         if !(self.optim.lr > 0.0 && self.optim.lr < 1.0) {
             bail!("optim.lr is {}, must be in (0, 1)", self.optim.lr);
         }
@@ -497,6 +578,52 @@ mod tests {
         let text = include_str!("../config/trainer.toml");
         let cfg: TrainerConfig = toml::from_str(text).unwrap();
         assert_eq!(cfg, TrainerConfig::default());
+    }
+
+    #[test]
+    fn model_overrides_reach_the_policy_config_and_bad_ones_are_refused() {
+        let text = r#"
+[model]
+preset = "small"
+sampler = "heun"
+sampler_sigma_min = 0.05
+alpha = 0.2
+distance_mask = "reference"
+sigma_sampler = { kind = "integers", num_timesteps = 10 }
+"#;
+        let cfg: TrainerConfig = toml::from_str(text).unwrap();
+        let p = cfg.model.policy_config().unwrap();
+        assert_eq!(p.bridge.sampler, SamplerKind::Heun);
+        assert_eq!(p.bridge.sampler_sigma_min, Some(0.05));
+        assert_eq!(p.bridge.sigma_sampler, SigmaSampler::Integers { num_timesteps: 10 });
+        assert_eq!(p.loss.alpha, 0.2);
+        assert_eq!(p.loss.distance_mask, DistanceMask::Reference);
+        // Unset overrides leave the preset's values.
+        let p = ModelConfig::default().policy_config().unwrap();
+        assert_eq!(p, PolicyConfig::small());
+        let bad: TrainerConfig = toml::from_str(
+            "[model]
+sampler_sigma_min = 20.0
+",
+        )
+        .unwrap();
+        assert!(format!("{:#}", bad.validate().unwrap_err()).contains("sampler_sigma_min"));
+        let e = toml::from_str::<TrainerConfig>(
+            "[model]
+sampler = \"rk4\"
+",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("rk4") || e.contains("unknown variant"), "{e}");
+        let bad: TrainerConfig = toml::from_str(
+            "[diagnostics]
+data = [\"held\"]
+k = [0]
+",
+        )
+        .unwrap();
+        assert!(format!("{:#}", bad.validate().unwrap_err()).contains("diagnostics.k"));
     }
 
     #[test]

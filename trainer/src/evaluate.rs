@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use navifleet_protocol::{CheckpointId, EvalResult};
+use navifleet_protocol::{CheckpointId, EvalOracle, EvalResult};
 use navifleet_sim::SimConfig;
 use navifleet_trainer::eval::{EvalOutcome, EvalRequest};
 use navifleet_trainer::publish::Publisher;
@@ -18,7 +18,7 @@ pub fn report_dir(run_dir: &Path, id: &CheckpointId) -> PathBuf {
 }
 
 /// Writes the report of `outcome` into `dir` and, with a publisher, records the summary (over
-/// the bridge rows, k > 0) in the checkpoint's manifest. `ddpm`: the checkpoint is the DDPM
+/// the bridge rows, k > 0, without an oracle) in the checkpoint's manifest. `ddpm`: the checkpoint is the DDPM
 /// baseline (named so in the tables). Returns the Markdown table.
 pub fn write_report(
     outcome: &EvalOutcome,
@@ -47,7 +47,10 @@ pub fn write_report(
         }
     }
     if let (Some(p), Some(req)) = (publisher, requests.first()) {
-        let bridge: Vec<EvalResult> = outcome.results.iter().filter(|r| r.k > 0).cloned().collect();
+        // The checkpoint's own score: bridge rows without an oracle (an oracle replaces part of
+        // the policy, so its rows diagnose the checkpoint rather than score it).
+        let bridge: Vec<EvalResult> =
+            outcome.results.iter().filter(|r| r.k > 0 && r.oracle == EvalOracle::None).cloned().collect();
         if !bridge.is_empty() {
             p.record_eval(&req.checkpoint, eval_summary(&bridge))?;
             p.pin(req.checkpoint.clone());

@@ -14,6 +14,7 @@ use navifleet_protocol::{CheckpointId, Keys};
 use navifleet_trainer::config::TrainerConfig;
 use navifleet_trainer::eval::{EvalOutcome, EvalRequest, SchedulerConfig, plan, run_evaluations};
 use navifleet_trainer::publish::{Publisher, wire_prior};
+use navifleet_trainer::report::diagnostics::HeldOutDiagnostics;
 use navifleet_trainer::report::{MetricsLog, MetricsRecord, write_loss_charts};
 use navifleet_trainer::train::state::{Snapshot, Stage, StateDir, TrainProgress};
 use navifleet_trainer::train::{Hooks, PublishRequest, StepMetrics};
@@ -46,6 +47,8 @@ pub struct RunHost {
     sim_config: String,
     /// Markdown tables of the evaluations finished in this process, for the final report.
     pub eval_tables: Vec<String>,
+    /// Held-out diagnostics (`[diagnostics]`), when the run has held-out data.
+    diagnostics: Option<(HeldOutDiagnostics, burn::tensor::Device)>,
 }
 
 impl RunHost {
@@ -91,7 +94,14 @@ impl RunHost {
             evals_started: 0,
             sim_config,
             eval_tables: Vec::new(),
+            diagnostics: None,
         })
+    }
+
+    /// Measures the weights on held-out data as `[diagnostics]` asks, on `device`.
+    pub fn with_diagnostics(mut self, diagnostics: Option<HeldOutDiagnostics>, device: burn::tensor::Device) -> Self {
+        self.diagnostics = diagnostics.map(|d| (d, device));
+        self
     }
 
     /// Starts evaluating `checkpoint` on the workers (no-op without a network session).
@@ -221,5 +231,21 @@ impl Hooks for RunHost {
 
     fn should_stop(&mut self) -> bool {
         self.stop.load(Ordering::Relaxed)
+    }
+
+    fn wants_diagnostics(&self, global_step: u64, last: bool) -> bool {
+        self.diagnostics.as_ref().is_some_and(|(d, _)| d.wants(global_step, last))
+    }
+
+    fn diagnose(&mut self, global_step: u64, policy: &navifleet_policy::Policy) -> Result<()> {
+        let Some((d, device)) = self.diagnostics.as_mut() else { return Ok(()) };
+        let r = d.measure(global_step, policy, device)?;
+        self.bar.println(format!(
+            "step {global_step}: held-out distance MSE {:.2} (predict-the-mean {:.2}); action MSE {}",
+            r.distance_mse,
+            r.distance_baseline_mse,
+            r.actions.iter().map(|a| format!("k={} {:.3}", a.0, a.1)).collect::<Vec<_>>().join(", ")
+        ));
+        Ok(())
     }
 }

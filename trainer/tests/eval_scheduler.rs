@@ -9,7 +9,9 @@ use std::collections::BTreeSet;
 use std::time::Duration;
 
 use navifleet_protocol::testkit::Loopback;
-use navifleet_protocol::{CheckpointId, Deployment, EvalJob, EvalResult, Keys, WirePrior, WorkerId, decode, encode};
+use navifleet_protocol::{
+    CheckpointId, Deployment, EvalJob, EvalResult, Keys, OutcomeClass, WirePrior, WorkerId, decode, encode,
+};
 use navifleet_trainer::config::EvalConfig;
 use navifleet_trainer::eval::{SchedulerConfig, plan, run_evaluations};
 use tokio::sync::mpsc;
@@ -38,6 +40,9 @@ fn result_for(job: &EvalJob, index: u32, worker: &WorkerId) -> EvalResult {
         inference_ms: 10.0,
         trace: vec![[0.0, 0.0], [1.0, 1.0]],
         error: None,
+        oracle: job.oracle,
+        outcome: if index.is_multiple_of(2) { OutcomeClass::Success } else { OutcomeClass::Timeout },
+        localization: Default::default(),
     }
 }
 

@@ -6,7 +6,7 @@
 
 use std::io::Write;
 
-use navifleet_protocol::{CheckpointId, EvalResult, WirePrior, WorkerId};
+use navifleet_protocol::{CheckpointId, EvalOracle, EvalResult, OutcomeClass, WirePrior, WorkerId};
 use navifleet_trainer::report::{
     MetricsLog, MetricsRecord, Stage, eval_summary, metrics_log, wilson_interval, write_eval_report, write_loss_charts,
 };
@@ -87,6 +87,9 @@ fn result(episode: u32, k: u32, success: bool) -> EvalResult {
         inference_ms: 9.5,
         trace: vec![],
         error: None,
+        oracle: EvalOracle::None,
+        outcome: if success { OutcomeClass::Success } else { OutcomeClass::Collision },
+        localization: Default::default(),
     }
 }
 

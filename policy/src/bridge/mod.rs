@@ -87,7 +87,35 @@ impl VeBridge {
             SigmaSampler::Continuous => {
                 (0..n).map(|_| rng.random_range(self.config.sigma_min..self.config.sigma_max)).collect()
             }
+            SigmaSampler::LogNormal { p_mean, p_std } => (0..n).map(|_| self.log_normal(p_mean, p_std, rng)).collect(),
+            SigmaSampler::SamplerGrid { max_steps } => {
+                let grids = self.grids(max_steps);
+                (0..n).map(|_| grid_sigma(&grids, rng)).collect()
+            }
+            SigmaSampler::LogNormalAndGrid { p_mean, p_std, grid_fraction, max_steps } => {
+                let grids = self.grids(max_steps);
+                (0..n)
+                    .map(|_| {
+                        if rng.random_bool(grid_fraction) {
+                            grid_sigma(&grids, rng)
+                        } else {
+                            self.log_normal(p_mean, p_std, rng)
+                        }
+                    })
+                    .collect()
+            }
         }
+    }
+
+    /// One draw of ln σ ~ N(p_mean, p_std²), clamped to the sampler's range.
+    fn log_normal(&self, p_mean: f64, p_std: f64, rng: &mut impl Rng) -> f64 {
+        let z: f64 = rng.sample(rand_distr::StandardNormal);
+        (p_mean + p_std * z).exp().clamp(self.config.sigma_min, self.config.sigma_max - 1e-4)
+    }
+
+    /// The σ grids of the configured sampler for k = 1..=max_steps.
+    fn grids(&self, max_steps: usize) -> Vec<Vec<f64>> {
+        (1..=max_steps).map(|k| self.sampler_settings(k).sigmas()).collect()
     }
 
     /// Bridge marginal sample `x_t = μ_t + s_t·noise` with μ_t = (t²/T²)x_T + (1 − t²/T²)x_0 and
@@ -142,6 +170,13 @@ impl VeBridge {
     pub fn sampler_settings(&self, steps: usize) -> SamplerSettings {
         SamplerSettings::from_config(&self.config, steps)
     }
+}
+
+/// A uniformly chosen grid, then one of its queried levels uniformly (its last entry is the 0 the
+/// sampler steps to, never queried).
+fn grid_sigma(grids: &[Vec<f64>], rng: &mut impl Rng) -> f64 {
+    let grid = &grids[rng.random_range(0..grids.len())];
+    grid[rng.random_range(0..grid.len() - 1)]
 }
 
 /// A `[B, 1, 1]` tensor of per-sample scalars, to broadcast over `[B, T, 2]`.
@@ -240,9 +275,39 @@ mod tests {
         }
         let mut cfg = BridgeConfig::reference();
         cfg.sigma_sampler = SigmaSampler::Continuous;
-        let s = VeBridge::new(cfg).sample_sigmas(2000, &mut rng);
+        let s = VeBridge::new(cfg.clone()).sample_sigmas(2000, &mut rng);
         assert!(s.iter().all(|v| (0.002..10.0).contains(v)));
         assert!(s.iter().any(|v| v.fract() != 0.0));
+
+        cfg.sigma_sampler = SigmaSampler::LogNormal { p_mean: -1.2, p_std: 1.2 };
+        let mut s = VeBridge::new(cfg.clone()).sample_sigmas(20_000, &mut rng);
+        assert!(s.iter().all(|v| (0.002..=9.9999).contains(v)));
+        s.sort_by(f64::total_cmp);
+        let median = s[s.len() / 2];
+        assert!((median.ln() + 1.2).abs() < 0.05, "median σ {median} is not e^-1.2");
+        let below_one = s.iter().filter(|v| **v < 1.0).count() as f64 / s.len() as f64;
+        assert!((below_one - 0.841).abs() < 0.02, "P(σ < 1) = {below_one}, expected Φ(1.2/1.2) = 0.841");
+
+        cfg.sigma_sampler = SigmaSampler::SamplerGrid { max_steps: 4 };
+        cfg.sampler_sigma_min = Some(0.1);
+        let bridge = VeBridge::new(cfg);
+        let allowed: Vec<f64> =
+            (1..=4).flat_map(|k| bridge.sampler_settings(k).sigmas()).filter(|s| *s > 0.0).collect();
+        let s = bridge.sample_sigmas(4000, &mut rng);
+        assert!(s.iter().all(|v| allowed.contains(v)), "a σ the sampler never queries was drawn");
+        for a in &allowed {
+            assert!(s.contains(a), "grid σ {a} never drawn");
+        }
+
+        let mut cfg = BridgeConfig::reference();
+        cfg.sigma_sampler =
+            SigmaSampler::LogNormalAndGrid { p_mean: -1.2, p_std: 1.2, grid_fraction: 0.2, max_steps: 4 };
+        let s = VeBridge::new(cfg).sample_sigmas(20_000, &mut rng);
+        // σ_max − 1e-4 starts every grid: a quarter of the grid draws (k = 1..4 have 1..4 levels,
+        // the first always σ_max − 1e-4, so 1/4·(1 + 1/2 + 1/3 + 1/4) ≈ 0.52 of them).
+        let at_start = s.iter().filter(|v| (**v - 9.9999).abs() < 1e-9).count() as f64 / s.len() as f64;
+        assert!((at_start - 0.2 * 0.5208).abs() < 0.015, "share at the grid's start {at_start}");
+        assert!(s.iter().all(|v| (0.002..=9.9999).contains(v)));
     }
 
     #[test]

@@ -1,5 +1,9 @@
-//! The bridge sampler (`karras_sample` → `sample_heun`, spec §3.3): Heun with the reference's
-//! downward churn half-step, guidance, clipping and a final Euler step; Euler as an option.
+//! The bridge samplers. [`SamplerKind::Heun`] is `karras_sample` → `sample_heun` exactly (spec
+//! §3.3): Heun with the reference's downward churn half-step, guidance, clipping and a final Euler
+//! step; Euler is its first-order variant. [`SamplerKind::Ancestral`] and [`SamplerKind::Dbim`]
+//! spend one network call per step and stay right at few steps, where the reference's churn turns
+//! into noise (`shared/reference/sampler`; the exact-denoiser tests in `exact_tests.rs` pin what
+//! each does at k = 1, 2, 4, 7, 10).
 //!
 //! It is generic over the denoiser (any `(x, σ) → D(x, σ)`) and over its noise source, so tests run
 //! it with a toy denoiser and fixed noise, and the model plugs in its preconditioned UNet.
@@ -27,8 +31,10 @@ pub struct SamplerSettings {
     pub guidance: f64,
     /// Clamp D̂ and the final x to [-1, 1].
     pub clip: bool,
-    /// Heun or Euler.
+    /// Which sampler walks the grid.
     pub kind: SamplerKind,
+    /// The last nonzero σ of the grid (the reference: `sigma_min`).
+    pub grid_sigma_min: f64,
     /// Keep every intermediate x (for visualising the denoising path).
     pub record_path: bool,
 }
@@ -45,21 +51,30 @@ impl SamplerSettings {
             guidance: c.guidance,
             clip: c.clip_denoised,
             kind: c.sampler,
+            grid_sigma_min: c.sampler_sigma_min.unwrap_or(c.sigma_min),
             record_path: false,
         }
     }
 
-    /// The σ grid, `steps + 1` values ending in 0.
-    pub fn sigmas(&self) -> Vec<f64> {
-        karras_sigmas(self.steps, self.sigma_min, self.sigma_max - 1e-4, self.rho)
+    /// The same settings with another sampler kind.
+    pub fn with_kind(mut self, kind: SamplerKind) -> Self {
+        self.kind = kind;
+        self
     }
 
-    /// Network evaluations one call costs: 3k − 1 for Heun with churn, 2k − 1 without churn.
+    /// The σ grid, `steps + 1` values ending in 0.
+    pub fn sigmas(&self) -> Vec<f64> {
+        karras_sigmas(self.steps, self.grid_sigma_min, self.sigma_max - 1e-4, self.rho)
+    }
+
+    /// Network evaluations one call costs: 3k − 1 for Heun with churn, 2k − 1 without churn;
+    /// k for Euler without churn, the ancestral and the DBIM samplers.
     pub fn nfe(&self) -> usize {
         let churn = usize::from(self.churn_step_ratio > 0.0);
         match self.kind {
             SamplerKind::Heun => self.steps * (2 + churn) - 1,
             SamplerKind::Euler => self.steps * (1 + churn),
+            SamplerKind::Ancestral | SamplerKind::Dbim => self.steps,
         }
     }
 }
@@ -115,8 +130,81 @@ pub fn sde_drift(x: Tensor<3>, denoised: Tensor<3>, sigma: f64) -> Tensor<3> {
     (x - denoised) * (2.0 / sigma)
 }
 
-/// Runs the bridge from `x_end` (the prior sample x_T, `[N, T, 2]`) to x_0.
+/// Runs the bridge from `x_end` (the prior sample x_T, `[N, T, 2]`) to x_0 with the settings'
+/// sampler.
 pub fn sample(
+    settings: &SamplerSettings,
+    denoiser: &mut impl Denoiser,
+    x_end: Tensor<3>,
+    noise: &mut impl NoiseSource,
+) -> SampleOutput {
+    match settings.kind {
+        SamplerKind::Heun | SamplerKind::Euler => sample_karras(settings, denoiser, x_end, noise),
+        SamplerKind::Ancestral | SamplerKind::Dbim => sample_one_call_per_step(settings, denoiser, x_end, noise),
+    }
+}
+
+/// The one-network-call-per-step samplers. Both query D̂ once at each grid σ_i and move to σ_{i+1}:
+/// - ancestral: x ← x̂_0 + r(x − x̂_0) + √(u²(1 − r))·ε with r = u²/t² (t = σ_i, u = σ_{i+1});
+/// - DBIM (η = 0): x ← a_u·x_T + b_u·x̂_0 + s_u·ε̂, with ε fresh on the first step and afterwards
+///   the noise the current x implies, ε̂ = (x − a_t·x_T − b_t·x̂_0)/s_t (a = t²/T², b = 1 − a,
+///   s = t√(1 − a), the bridge marginal of spec §3.1).
+///
+/// At u = 0 both return x̂_0, so the last step is the denoiser's answer at the grid's last σ.
+fn sample_one_call_per_step(
+    settings: &SamplerSettings,
+    denoiser: &mut impl Denoiser,
+    x_end: Tensor<3>,
+    noise: &mut impl NoiseSource,
+) -> SampleOutput {
+    let sigmas = settings.sigmas();
+    let device = x_end.device();
+    let shape = x_end.dims();
+    let t_max2 = settings.sigma_max * settings.sigma_max;
+    let marginal = |t: f64| {
+        let a = t * t / t_max2;
+        (a, 1.0 - a, t * (1.0 - a).max(0.0).sqrt())
+    };
+    let mut x = x_end.clone();
+    let mut path = Vec::new();
+    if settings.record_path {
+        path.push(x.clone());
+    }
+    for i in 0..settings.steps {
+        let (t, u) = (sigmas[i], sigmas[i + 1]);
+        let d = denoiser.denoise(x.clone(), t);
+        let x0 = if settings.clip { d.clamp(-1.0, 1.0) } else { d };
+        x = if u == 0.0 {
+            x0
+        } else {
+            match settings.kind {
+                SamplerKind::Dbim => {
+                    let (a_u, b_u, s_u) = marginal(u);
+                    let eps = if i == 0 {
+                        noise.standard_normal(shape, &device)
+                    } else {
+                        let (a_t, b_t, s_t) = marginal(t);
+                        (x - x_end.clone() * a_t - x0.clone() * b_t) / s_t
+                    };
+                    x_end.clone() * a_u + x0 * b_u + eps * s_u
+                }
+                _ => {
+                    let r = u * u / (t * t);
+                    let std = (u * u * (1.0 - r)).max(0.0).sqrt();
+                    x0.clone() + (x - x0) * r + noise.standard_normal(shape, &device) * std
+                }
+            }
+        };
+        if settings.record_path {
+            path.push(x.clone());
+        }
+    }
+    let x = if settings.clip { x.clamp(-1.0, 1.0) } else { x };
+    SampleOutput { x, nfe: settings.steps, path }
+}
+
+/// `sample_heun` (and its Euler variant): the reference's sampler, step for step.
+fn sample_karras(
     settings: &SamplerSettings,
     denoiser: &mut impl Denoiser,
     x_end: Tensor<3>,
@@ -166,6 +254,10 @@ pub fn sample(
     let x = if clip { x.clamp(-1.0, 1.0) } else { x };
     SampleOutput { x, nfe, path }
 }
+
+#[cfg(test)]
+#[path = "exact_tests.rs"]
+mod exact_tests;
 
 #[cfg(test)]
 mod tests {

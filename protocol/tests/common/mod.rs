@@ -30,6 +30,27 @@ fn prior() -> impl Strategy<Value = WirePrior> {
     prop_oneof![Just(WirePrior::Gaussian), Just(WirePrior::Rule), Just(WirePrior::Cvae)]
 }
 
+fn oracle() -> impl Strategy<Value = EvalOracle> {
+    prop_oneof![Just(EvalOracle::None), Just(EvalOracle::TrueLocalisation), Just(EvalOracle::ExpertActions)]
+}
+
+/// Valid statistics: none without ticks, the mean at most the maximum.
+fn localization() -> impl Strategy<Value = LocalizationStats> {
+    (0u32..500, 0u32..40, 0.0f32..=1.0, 0.0f32..=1.0, 0.0f32..=1.0).prop_map(|(ticks, max, share, off, late)| {
+        if ticks == 0 {
+            LocalizationStats::default()
+        } else {
+            LocalizationStats {
+                ticks,
+                mean_abs_nodes: max as f32 * share,
+                max_abs_nodes: max,
+                off_fraction: off,
+                late_off_fraction: late,
+            }
+        }
+    })
+}
+
 fn summary() -> impl Strategy<Value = EvalSummary> {
     (any::<u32>(), 0.0f32..=1.0, f32s(), f32s(), f32s()).prop_map(|(episodes, s, c, p, t)| EvalSummary {
         episodes,
@@ -127,12 +148,12 @@ fn eval_messages() -> impl Strategy<Value = AnyMessage> {
     prop_oneof![
         (
             (any::<u64>(), any::<u64>(), ckpt(), prior(), 0u32..64, 1u32..64),
-            (any::<u32>(), text(), vec(spec, 1..4), any::<u64>(), 0u8..=100),
+            (any::<u32>(), text(), vec(spec, 1..4), any::<u64>(), 0u8..=100, oracle()),
         )
             .prop_map(
                 |(
                     (eval, job, checkpoint, prior, k, num_samples),
-                    (max_steps, sim_config, episodes, deadline_ms, jpeg_quality),
+                    (max_steps, sim_config, episodes, deadline_ms, jpeg_quality, oracle),
                 )| {
                     AnyMessage::EvalJob(EvalJob {
                         eval,
@@ -144,6 +165,7 @@ fn eval_messages() -> impl Strategy<Value = AnyMessage> {
                         max_steps,
                         sim_config,
                         jpeg_quality,
+                        oracle,
                         episodes,
                         deadline_ms,
                     })
@@ -153,8 +175,16 @@ fn eval_messages() -> impl Strategy<Value = AnyMessage> {
             (any::<u64>(), any::<u64>(), any::<u32>(), id(), ckpt(), text(), any::<u64>(), text()),
             (any::<u64>(), prior(), any::<u32>(), any::<bool>(), text(), any::<u32>(), f32s(), f32s()),
             (f32s(), any::<u32>(), f32s(), vec([f32s(), f32s()], 0..8), proptest::option::of(text())),
+            (oracle(), 0usize..3, localization()),
         )
-            .prop_map(|((eval, job, episode, worker, checkpoint, scene, world_seed, task), a, b)| {
+            .prop_map(|((eval, job, episode, worker, checkpoint, scene, world_seed, task), a, b, c)| {
+                // The class must agree with success and error (a validation rule): derived from
+                // them, with the failure class drawn.
+                let outcome = match (&b.4, a.3) {
+                    (Some(_), _) => OutcomeClass::Error,
+                    (None, true) => OutcomeClass::Success,
+                    (None, false) => [OutcomeClass::Lost, OutcomeClass::Collision, OutcomeClass::Timeout][c.1],
+                };
                 AnyMessage::EvalResult(EvalResult {
                     eval,
                     job,
@@ -177,6 +207,9 @@ fn eval_messages() -> impl Strategy<Value = AnyMessage> {
                     inference_ms: b.2,
                     trace: b.3,
                     error: b.4,
+                    oracle: c.0,
+                    outcome,
+                    localization: c.2,
                 })
             }),
     ]

@@ -10,7 +10,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use navifleet_protocol::transfer::{CheckpointServer, CheckpointStore};
-use navifleet_protocol::{CheckpointId, NetworkArgs, Role};
+use navifleet_protocol::{CheckpointId, EvalOracle, NetworkArgs, Role};
 use navifleet_trainer::config::TrainerConfig;
 use navifleet_trainer::eval::{SchedulerConfig, plan, run_evaluations};
 use navifleet_trainer::publish::Publisher;
@@ -47,6 +47,10 @@ pub struct EvalArgs {
     /// Control-step cap per episode.
     #[arg(long)]
     pub max_steps: Option<u32>,
+    /// Oracle evaluations beside the normal one, comma-separated: `true_localisation`,
+    /// `expert_actions` (which part of the policy fails; `none` clears the config's list).
+    #[arg(long, value_delimiter = ',', value_parser = parse_oracle)]
+    pub oracle: Vec<EvalOracle>,
     /// Simulator config (TOML) the workers run with.
     #[arg(long)]
     pub sim_config: Option<PathBuf>,
@@ -59,6 +63,15 @@ pub struct EvalArgs {
     /// Network flags (hub by default: the workers connect here).
     #[command(flatten)]
     pub net: NetworkArgs,
+}
+
+/// An oracle by its config name (`none`, `true_localisation`, `expert_actions`).
+fn parse_oracle(s: &str) -> std::result::Result<EvalOracle, String> {
+    let s = s.trim();
+    EvalOracle::ALL
+        .into_iter()
+        .find(|o| o.name() == s || (s == "true_localization" && *o == EvalOracle::TrueLocalisation))
+        .ok_or_else(|| format!("unknown oracle {s:?} (expected none, true_localisation or expert_actions)"))
 }
 
 /// Runs the evaluation and prints the table.
@@ -86,6 +99,9 @@ pub fn run(args: &EvalArgs) -> Result<String> {
     }
     if let Some(m) = args.max_steps {
         e.max_steps = m;
+    }
+    if !args.oracle.is_empty() {
+        e.oracle = args.oracle.iter().copied().filter(|o| *o != EvalOracle::None).collect();
     }
     if let Some(s) = &args.sim_config {
         e.sim_config = Some(s.clone());

@@ -17,7 +17,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use navifleet_protocol::transfer::{CheckpointServer, CheckpointStore};
-use navifleet_protocol::{CheckpointId, EvalResult, EvalSummary, Keys, NetworkArgs, NetworkConfig, Role};
+use navifleet_protocol::{CheckpointId, EvalOracle, EvalResult, EvalSummary, Keys, NetworkArgs, NetworkConfig, Role};
 use navifleet_trainer::config::TrainerConfig;
 use navifleet_trainer::eval::{SchedulerConfig, plan, run_evaluations};
 use navifleet_trainer::ingest::{EpisodeIngest, IngestConfig};
@@ -278,9 +278,16 @@ async fn evaluate_on_workers(
         ..SchedulerConfig::default()
     };
     let outcome = run_evaluations(&session, &keys, &requests, &sched, |_, _| {}).await?;
-    let bridge: Vec<EvalResult> = outcome.results.iter().filter(|r| r.k > 0 && r.error.is_none()).cloned().collect();
+    // The gate judges the policy itself: oracle rows (part of it replaced by ground truth) are
+    // diagnostics only.
+    let bridge: Vec<EvalResult> = outcome
+        .results
+        .iter()
+        .filter(|r| r.k > 0 && r.error.is_none() && r.oracle == EvalOracle::None)
+        .cloned()
+        .collect();
     if bridge.is_empty() {
-        bail!("no evaluation episode of the bridge (k > 0) finished without an error");
+        bail!("no evaluation episode of the bridge (k > 0, no oracle) finished without an error");
     }
     let summary = eval_summary(&bridge);
     let dir = evaluate::report_dir(&cfg.run_dir(), &id);

@@ -17,6 +17,7 @@ use navifleet_protocol::{CheckpointId, NetworkArgs, Role};
 use navifleet_trainer::config::{DataSource, TrainerConfig};
 use navifleet_trainer::loader::{DataMix, DistributedLoader, LocalLoader};
 use navifleet_trainer::publish::Publisher;
+use navifleet_trainer::report::diagnostics::HeldOutDiagnostics;
 use navifleet_trainer::train::state::StateDir;
 use navifleet_trainer::train::{BatchSource, RunEnd, Trainer};
 
@@ -229,7 +230,11 @@ pub fn execute(cfg: TrainerConfig, args: &TrainArgs, finetune: Option<FinetunePl
         stop.clone(),
         resume_step,
         total,
-    )?;
+    )?
+    .with_diagnostics(
+        HeldOutDiagnostics::open(&cfg, trainer.policy_config(), &run_dir, resume_step)?,
+        trainer.plain_device().clone(),
+    );
     let end = trainer.run(source.as_mut(), &mut host)?;
     let progress = trainer.progress().clone();
     if end == RunEnd::Finished

@@ -37,7 +37,7 @@ use procs::{Binaries, ChildProc};
 use report::{DemoReport, Phase};
 use setup::{DemoPlan, Layout};
 
-/// Flags of `demo`. The defaults finish in about ten minutes on a 2-core machine; the flags
+/// Flags of `demo`. The defaults finish in about fifteen minutes on a 2-core machine; the flags
 /// scale it up (more data, steps, robots, evaluation routes).
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
@@ -47,8 +47,9 @@ pub struct DemoArgs {
     /// Replace `--out` if it already holds something.
     #[arg(long)]
     pub force: bool,
-    /// Expert episodes to synthesise.
-    #[arg(long, default_value_t = 24, value_parser = clap::value_parser!(u32).range(2..=100_000))]
+    /// Expert episodes to synthesise (a few seconds: more routes teach the distance head more
+    /// views of each world than more steps on the same ones).
+    #[arg(long, default_value_t = 96, value_parser = clap::value_parser!(u32).range(2..=100_000))]
     pub episodes: u32,
     /// Data workers (separate processes; each serves every episode and runs evaluations).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
@@ -57,7 +58,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=64))]
     pub robots: u32,
     /// Policy steps of the base training run.
-    #[arg(long, default_value_t = 600, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 900, value_parser = clap::value_parser!(u64).range(1..))]
     pub steps: u64,
     /// Policy steps of the fine-tune.
     #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
@@ -66,7 +67,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..=4096))]
     pub batch_size: u64,
     /// Evaluation routes per world (two worlds), the same before and after fine-tuning.
-    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..=10_000))]
     pub eval_episodes: u64,
     /// Fleet episodes to collect after the rollout, before fine-tuning.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=100_000))]
@@ -74,11 +75,14 @@ pub struct DemoArgs {
     /// Control-step cap of an episode, in evaluation and on the robots (4 Hz: 120 = 30 s).
     #[arg(long, default_value_t = 120, value_parser = clap::value_parser!(u32).range(10..=100_000))]
     pub max_steps: u32,
-    /// Sampler steps k of the bridge, in evaluation and on the robots.
-    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    /// Sampler steps k of the bridge, in evaluation and on the robots (the `small` preset's
+    /// ancestral sampler is right from k = 4 on; the reference's Heun sampler needs k ≥ 7).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=1000))]
     pub k: u32,
-    /// The rollout's gate on the evaluation and the robots' health (`rollout start --gate`).
-    #[arg(long, default_value = "success>=0,collisions<=5")]
+    /// The rollout's gate on the evaluation and the robots' health (`rollout start --gate`): a
+    /// checkpoint that reaches fewer than a quarter of the evaluation routes, or collides more
+    /// than once a route, is rolled back (an untrained one reaches none).
+    #[arg(long, default_value = "success>=0.25,collisions<=1")]
     pub gate: String,
     /// Compute device of training and evaluation: flex, tch, tch-cuda:N, cuda:N.
     #[arg(long, default_value = "flex", env = "NAVIFLEET_DEVICE")]
@@ -283,33 +287,25 @@ pub fn run(args: &DemoArgs, log_level: Option<&str>) -> Result<String> {
     // 1. Keys and expert data.
     say.step(&format!("synthesising {} expert episodes in simulator worlds 101-102", plan.episodes));
     commands::keygen::run(&commands::keygen::KeygenArgs { out: layout.key() })?;
-    let per_world = plan.episodes.div_ceil(2).to_string();
-    ChildProc::run(
-        "synth",
-        &bins.worker,
-        &strings(&[
-            "synth",
-            "--out",
-            &layout.expert().display().to_string(),
-            "--scene",
-            "indoor",
-            "--episodes",
-            &plan.episodes.to_string(),
-            "--episodes-per-world",
-            &per_world,
-            "--seed",
-            "101",
-            "--steering-noise",
-            "0.3",
-            "--sim-config",
-            &layout.sim_config().display().to_string(),
-            "--threads",
-            "2",
-        ]),
-        &layout.logs(),
-        limit,
-    )?;
-    say.note(&format!("MCAP episodes in {}", layout.expert().display()));
+    // Expert data in worlds 101-102 (noisy steering, so recoveries are in it), and held-out
+    // episodes in world 103, which no training episode uses, for the training diagnostics.
+    let synth = |name: &str, out: PathBuf, episodes: u32, per_world: u32, seed: &str, steering: Option<&str>| {
+        let mut a = strings(&["synth", "--out", &out.display().to_string(), "--scene", "indoor"]);
+        a.extend(strings(&["--episodes", &episodes.to_string(), "--episodes-per-world", &per_world.to_string()]));
+        a.extend(strings(&["--seed", seed, "--sim-config", &layout.sim_config().display().to_string()]));
+        a.extend(strings(&["--threads", "2"]));
+        if let Some(noise) = steering {
+            a.extend(strings(&["--steering-noise", noise]));
+        }
+        ChildProc::run(name, &bins.worker, &a, &layout.logs(), limit)
+    };
+    synth("synth", layout.expert(), plan.episodes, plan.episodes.div_ceil(2), "101", Some("0.3"))?;
+    synth("synth-heldout", layout.heldout(), 8, 8, "103", None)?;
+    say.note(&format!(
+        "MCAP episodes in {}; 8 held-out episodes (world 103) for the training diagnostics in {}",
+        layout.expert().display(),
+        layout.heldout().display()
+    ));
 
     // 2. Workers: shards of the expert data and of the fleet folder (rescanned), evaluations.
     say.step(&format!("starting {} data worker(s) and training the small policy on their shards", args.workers));
@@ -325,6 +321,10 @@ pub fn run(args: &DemoArgs, log_level: Option<&str>) -> Result<String> {
             &layout.fleet().display().to_string(),
             "--rescan-ms",
             "1000",
+            // One worker serves every episode as a shard: let it hold a lease per shard, or the
+            // loader's grants beyond the default 64 are refused (and retried) at each epoch start.
+            "--max-leases",
+            "256",
             "--trusted-key",
             &layout.public_key().display().to_string(),
             "--checkpoint-cache",
@@ -557,4 +557,33 @@ fn init_logging(file: &std::path::Path, level: Option<&str>) -> Result<()> {
         )
         .try_init()
         .map_err(|e| anyhow::anyhow!("setting up logging: {e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use navifleet_protocol::EvalSummary;
+    use navifleet_trainer::rollout::gate::{NOT_IN_EVAL, Verdict, eval_value, judge};
+
+    fn verdict(gate: &str, success_rate: f32, collisions_per_episode: f32) -> Verdict {
+        let gate = navifleet_trainer::rollout::parse_gate(gate).unwrap();
+        let s = EvalSummary {
+            episodes: 16,
+            success_rate,
+            collisions_per_episode,
+            mean_path_length_m: 3.0,
+            mean_time_s: 20.0,
+        };
+        judge(&gate, |m| eval_value(&s, m), &NOT_IN_EVAL)
+    }
+
+    /// The demo's default gate rolls back what an untrained or colliding checkpoint evaluates to,
+    /// and passes what the default training reaches (31 % in docs/demo-report.md).
+    #[test]
+    fn the_default_gate_fails_a_bad_checkpoint() {
+        let args = parse::<DemoArgs>(&[]).unwrap();
+        assert!(matches!(verdict(&args.gate, 0.0, 0.2), Verdict::Fail(_)), "an untrained policy reaches nothing");
+        assert!(matches!(verdict(&args.gate, 0.5, 2.0), Verdict::Fail(_)), "a colliding one");
+        assert!(matches!(verdict(&args.gate, 0.31, 0.56), Verdict::Pass));
+    }
 }

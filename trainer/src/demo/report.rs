@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use navifleet_protocol::{CheckpointId, EvalResult, RobotView, RolloutView};
+use navifleet_protocol::{CheckpointId, EvalResult, OutcomeClass, RobotView, RolloutView};
 use navifleet_trainer::config::FleetSelect;
 use navifleet_trainer::finetune::scan_fleet;
 use navifleet_trainer::report::{LineChart, Series, eval_summary, wilson_interval};
@@ -55,6 +55,10 @@ struct EvalRow {
     collisions: f64,
     path_m: f64,
     time_s: f64,
+    /// Failed episodes by the part that failed: (lost localisation, collision, timeout).
+    failures: (u32, u32, u32),
+    /// Mean absolute localisation error over every localised tick, map nodes.
+    localization_mae: f64,
 }
 
 impl DemoReport {
@@ -111,9 +115,24 @@ impl DemoReport {
             .map(serde_json::from_str)
             .collect::<std::result::Result<_, _>>()
             .with_context(|| format!("parsing {}", path.display()))?;
-        let bridge: Vec<EvalResult> = results.into_iter().filter(|r| r.k > 0 && r.error.is_none()).collect();
+        let bridge: Vec<EvalResult> = results
+            .into_iter()
+            .filter(|r| r.k > 0 && r.error.is_none() && r.oracle == navifleet_protocol::EvalOracle::None)
+            .collect();
         let s = eval_summary(&bridge);
         let successes = (f64::from(s.success_rate) * f64::from(s.episodes)).round() as u32;
+        let count = |c: OutcomeClass| bridge.iter().filter(|r| r.outcome == c).count() as u32;
+        let failures = (count(OutcomeClass::Lost), count(OutcomeClass::Collision), count(OutcomeClass::Timeout));
+        let ticks: f64 = bridge.iter().map(|r| f64::from(r.localization.ticks)).sum();
+        let localization_mae = if ticks > 0.0 {
+            bridge
+                .iter()
+                .map(|r| f64::from(r.localization.mean_abs_nodes) * f64::from(r.localization.ticks))
+                .sum::<f64>()
+                / ticks
+        } else {
+            0.0
+        };
         Ok(EvalRow {
             label,
             id: which.0.clone(),
@@ -122,6 +141,8 @@ impl DemoReport {
             collisions: f64::from(s.collisions_per_episode),
             path_m: f64::from(s.mean_path_length_m),
             time_s: f64::from(s.mean_time_s),
+            failures,
+            localization_mae,
         })
     }
 
@@ -218,18 +239,22 @@ fn pct(successes: u32, n: u32) -> String {
 
 fn eval_table(rows: &[EvalRow]) -> String {
     let mut out = String::from(
-        "| | checkpoint | episodes | success [95% CI] | collisions / episode | path length (m), successful | time (s) |\n\
-         |---|---|---:|---|---:|---:|---:|\n",
+        "| | checkpoint | episodes | success [95% CI] | failures: lost / collision / timeout | localisation error (nodes) | collisions / episode | path length (m), successful | time (s) |\n\
+         |---|---|---:|---|---|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let path = if r.successes > 0 { format!("{:.2}", r.path_m) } else { "n/a".into() };
         let _ = writeln!(
             out,
-            "| {} | `{}` | {} | {} | {:.2} | {path} | {:.1} |",
+            "| {} | `{}` | {} | {} | {} / {} / {} | {:.2} | {:.2} | {path} | {:.1} |",
             r.label,
             &r.id.as_str()[..12],
             r.episodes,
             pct(r.successes, r.episodes),
+            r.failures.0,
+            r.failures.1,
+            r.failures.2,
+            r.localization_mae,
             r.collisions,
             r.time_s
         );
@@ -238,14 +263,25 @@ fn eval_table(rows: &[EvalRow]) -> String {
 }
 
 fn eval_csv(rows: &[EvalRow]) -> String {
-    let mut out =
-        String::from("row,checkpoint,episodes,successes,success_rate,collisions_per_episode,path_length_m,time_s\n");
+    let mut out = String::from(
+        "row,checkpoint,episodes,successes,success_rate,collisions_per_episode,path_length_m,time_s,lost,collision,timeout,localization_mae_nodes\n",
+    );
     for r in rows {
         let rate = if r.episodes > 0 { f64::from(r.successes) / f64::from(r.episodes) } else { 0.0 };
         let _ = writeln!(
             out,
-            "{},{},{},{},{rate:.4},{:.4},{:.4},{:.3}",
-            r.label, r.id, r.episodes, r.successes, r.collisions, r.path_m, r.time_s
+            "{},{},{},{},{rate:.4},{:.4},{:.4},{:.3},{},{},{},{:.3}",
+            r.label,
+            r.id,
+            r.episodes,
+            r.successes,
+            r.collisions,
+            r.path_m,
+            r.time_s,
+            r.failures.0,
+            r.failures.1,
+            r.failures.2,
+            r.localization_mae
         );
     }
     out

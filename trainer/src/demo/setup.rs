@@ -56,6 +56,11 @@ impl Layout {
     pub fn expert(&self) -> PathBuf {
         self.root.join("data/expert")
     }
+    /// Held-out expert episodes in a world the training data does not use, for the training
+    /// run's diagnostics (the distance head and the action error on unseen views).
+    pub fn heldout(&self) -> PathBuf {
+        self.root.join("data/heldout")
+    }
     /// Episodes the robots uploaded, as ingest stored them (`<robot>/<episode>.mcap`).
     pub fn fleet(&self) -> PathBuf {
         self.root.join("fleet")
@@ -184,6 +189,16 @@ key = "{key}"
 store = "{store}"
 keep_last = 20
 
+# Held-out episodes (world 103, which no training episode uses): the distance head against the
+# predict-the-mean baseline, the action error and the denoising error per σ, during training
+# (runs/<run>/diagnostics.csv and plots/diagnostics-*.png).
+[diagnostics]
+data = ["{heldout}"]
+every_steps = 500
+max_samples = 96
+k = [{k}]
+num_samples = 4
+
 # Unseen routes (task seeds 100..) in the worlds the expert data comes from; the same for the
 # base checkpoint and the fine-tuned one.
 [eval]
@@ -219,6 +234,7 @@ tick_ms = 500
             batch = p.batch_size,
             key = self.key().display(),
             store = self.store().display(),
+            heldout = self.heldout().display(),
             eval_episodes = p.eval_episodes,
             max_steps = p.max_steps,
             k = p.k,

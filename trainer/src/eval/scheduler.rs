@@ -128,7 +128,11 @@ pub async fn run_evaluations(
                 }
                 let Some(&ri) = by_eval.get(&r.eval) else { continue }; // another evaluation's
                 let req = &requests[ri];
-                if r.episode as usize >= req.episodes.len() || r.checkpoint != req.checkpoint || r.k != req.k {
+                if r.episode as usize >= req.episodes.len()
+                    || r.checkpoint != req.checkpoint
+                    || r.k != req.k
+                    || r.oracle != req.oracle
+                {
                     malformed(&mut out, "result/mismatch", format!("episode {} of eval {} does not match the request", r.episode, r.eval));
                     continue;
                 }
@@ -192,6 +196,7 @@ pub async fn run_evaluations(
                 max_steps: req.max_steps,
                 sim_config: req.sim_config.clone(),
                 jpeg_quality: req.jpeg_quality,
+                oracle: req.oracle,
                 episodes: picked.iter().map(|&i| req.episodes[i as usize].clone()).collect(),
                 deadline_ms: cfg.episode_deadline.as_millis() as u64,
             };

@@ -4,13 +4,20 @@
 //! by (evaluation, episode) and counted once (a result without an error wins over an errored
 //! copy, otherwise the first one received); errored episodes (`error` set: their metrics are
 //! void) are counted and listed separately and never averaged in. The rest is grouped by
-//! (checkpoint, scene, task, prior, k) into [`EvalRow`]s:
+//! (checkpoint, scene, task, prior, k, oracle) into [`EvalRow`]s:
 //!
 //! * success rate with its 95 % Wilson score interval ([`wilson_interval`]), which stays inside
 //!   [0, 1] and is honest for the small episode counts of an evaluation (0/5 is not "0 ± 0");
 //! * collisions per trial, mean ± std over all episodes;
 //! * path length, mean ± std **of successful runs only** (the paper's Table 1; n/a when none);
-//! * mean episode time and mean inference time per control step.
+//! * mean episode time and mean inference time per control step;
+//! * the failure breakdown ([`FailureCounts`]: lost / collision / timeout / error, as the worker
+//!   classified each episode) and the localisation error against the exact pose (tick-weighted
+//!   mean absolute error in nodes, share of ticks more than 2 nodes off).
+//!
+//! Oracle rows ([`EvalOracle`]: the same routes with true localisation, or with the expert's
+//! actions) are their own groups, labelled in the method column, and never go into Table 3 or
+//! the manifest summary ([`eval_summary`]): they diagnose the checkpoint, they do not score it.
 //!
 //! Standard deviations are population ones (divided by n), as in the simulator's
 //! [`MetricsSummary`](navifleet_sim::MetricsSummary).
@@ -23,7 +30,7 @@ use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
-use navifleet_protocol::{CheckpointId, EvalResult, EvalSummary, WirePrior, WorkerId};
+use navifleet_protocol::{CheckpointId, EvalOracle, EvalResult, EvalSummary, OutcomeClass, WirePrior, WorkerId};
 
 use super::{ReportError, Result, csv_field, md_cell, write_file};
 
@@ -87,6 +94,8 @@ pub struct EvalGroup {
     pub k: u32,
     /// The checkpoint is the DDPM baseline (its prior is always Gaussian noise), not a bridge.
     pub ddpm: bool,
+    /// What the evaluation replaced with ground truth (none: the policy alone).
+    pub oracle: EvalOracle,
 }
 
 impl EvalGroup {
@@ -98,23 +107,33 @@ impl EvalGroup {
             prior: r.prior,
             k: r.k,
             ddpm: false,
+            oracle: r.oracle,
         }
     }
 
     /// The method as the paper names it: `Gaussian prior, k=10`, or `Gaussian prior alone
-    /// (source)` for k = 0.
+    /// (source)` for k = 0; oracle rows say what was replaced (`… + true localisation (oracle)`,
+    /// `Expert actions + learned localisation (oracle)`: no action was generated, so neither the
+    /// prior nor k is named).
     pub fn method(&self) -> String {
-        if self.ddpm {
-            return format!("DDPM baseline, k={}", self.k);
+        let policy = if self.ddpm {
+            format!("DDPM baseline, k={}", self.k)
+        } else {
+            let prior = prior_label(self.prior);
+            if self.k == 0 { format!("{prior} alone (source)") } else { format!("{prior}, k={}", self.k) }
+        };
+        match self.oracle {
+            EvalOracle::None => policy,
+            EvalOracle::TrueLocalisation => format!("{policy} + true localisation (oracle)"),
+            EvalOracle::ExpertActions => "Expert actions + learned localisation (oracle)".into(),
         }
-        let prior = prior_label(self.prior);
-        if self.k == 0 { format!("{prior} alone (source)") } else { format!("{prior}, k={}", self.k) }
     }
 
     /// Table order: checkpoint, scene, task (basic, adaptation, others by name), prior (as in
-    /// the paper: Gaussian, rule-based, learning-based), k.
-    fn sort_key(&self) -> (&str, &str, (u8, &str), u8, u32) {
-        (self.checkpoint.as_str(), &self.scene, task_order(&self.task), prior_order(self.prior), self.k)
+    /// the paper: Gaussian, rule-based, learning-based), k, then the oracle rows after the
+    /// normal one of their k.
+    fn sort_key(&self) -> (&str, &str, (u8, &str), u8, u32, EvalOracle) {
+        (self.checkpoint.as_str(), &self.scene, task_order(&self.task), prior_order(self.prior), self.k, self.oracle)
     }
 }
 
@@ -152,6 +171,27 @@ fn task_order(t: &str) -> (u8, &str) {
     }
 }
 
+/// How the episodes of a row ended, by the worker's class ([`OutcomeClass`]): successes are
+/// [`EvalRow::successes`], the rest is broken down here so a reader sees which part failed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FailureCounts {
+    /// Failed while the localisation was off (the distance head got lost).
+    pub lost: u32,
+    /// Failed, not lost, with a collision (the action generator drove into something).
+    pub collision: u32,
+    /// Failed otherwise: out of time, step cap, stuck in free space.
+    pub timeout: u32,
+    /// Could not run (excluded from every other number).
+    pub error: u32,
+}
+
+impl FailureCounts {
+    /// `lost / collision / timeout / error`.
+    pub fn cell(&self) -> String {
+        format!("{} / {} / {} / {}", self.lost, self.collision, self.timeout, self.error)
+    }
+}
+
 /// The aggregate of one [`EvalGroup`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct EvalRow {
@@ -175,6 +215,14 @@ pub struct EvalRow {
     pub time_mean_s: Option<f64>,
     /// Mean policy inference time per control step, milliseconds.
     pub inference_mean_ms: Option<f64>,
+    /// The failed and errored episodes by class.
+    pub failures: FailureCounts,
+    /// Localised control ticks over the row's episodes.
+    pub localization_ticks: u64,
+    /// Mean |localised node − true node| over those ticks, nodes; `None` without ticks.
+    pub localization_mae_nodes: Option<f64>,
+    /// Share of those ticks more than 2 nodes off; `None` without ticks.
+    pub localization_off_fraction: Option<f64>,
 }
 
 /// An episode that could not be run, listed in the report instead of averaged in.
@@ -362,6 +410,13 @@ impl EvalTable {
                 f(r.path_length_m.map(|p| p.std)),
                 f(r.time_mean_s),
                 f(r.inference_mean_ms),
+                g.oracle.name().to_owned(),
+                r.failures.lost.to_string(),
+                r.failures.collision.to_string(),
+                r.failures.timeout.to_string(),
+                r.localization_ticks.to_string(),
+                f(r.localization_mae_nodes),
+                f(r.localization_off_fraction),
             ];
             csv.push_str(&fields.join(","));
             csv.push('\n');
@@ -370,10 +425,12 @@ impl EvalTable {
     }
 }
 
-/// Columns of [`EvalTable::to_csv`].
+/// Columns of [`EvalTable::to_csv`]. The diagnosis columns come last so scripts that read the
+/// first ones by position keep working; `errored` is the breakdown's error count.
 pub const CSV_HEADER: &str = "checkpoint,scene,task,prior,k,method,episodes,errored,successes,success_rate,\
 success_ci95_low,success_ci95_high,collisions_mean,collisions_std,successful_paths,path_length_mean_m,\
-path_length_std_m,time_mean_s,inference_mean_ms";
+path_length_std_m,time_mean_s,inference_mean_ms,oracle,lost,collision,timeout,localization_ticks,\
+localization_mae_nodes,localization_off_fraction";
 
 fn row(group: EvalGroup, rs: &[&EvalResult], errored: u32) -> EvalRow {
     let n = rs.len() as u32;
@@ -381,6 +438,19 @@ fn row(group: EvalGroup, rs: &[&EvalResult], errored: u32) -> EvalRow {
     let mean =
         |f: &dyn Fn(&EvalResult) -> f64| MeanStd::of(&rs.iter().map(|r| f(r)).collect::<Vec<_>>()).map(|m| m.mean);
     let lengths: Vec<f64> = rs.iter().filter(|r| r.success).map(|r| f64::from(r.path_length_m)).collect();
+    let class = |c: OutcomeClass| rs.iter().filter(|r| r.outcome == c).count() as u32;
+    let failures = FailureCounts {
+        lost: class(OutcomeClass::Lost),
+        collision: class(OutcomeClass::Collision),
+        timeout: class(OutcomeClass::Timeout),
+        error: errored,
+    };
+    // Tick-weighted, so a long episode's localisation counts for its length.
+    let ticks: u64 = rs.iter().map(|r| u64::from(r.localization.ticks)).sum();
+    let per_tick = |f: &dyn Fn(&EvalResult) -> f32| {
+        (ticks > 0)
+            .then(|| rs.iter().map(|r| f64::from(f(r)) * f64::from(r.localization.ticks)).sum::<f64>() / ticks as f64)
+    };
     EvalRow {
         group,
         episodes: n,
@@ -392,6 +462,10 @@ fn row(group: EvalGroup, rs: &[&EvalResult], errored: u32) -> EvalRow {
         path_length_m: MeanStd::of(&lengths),
         time_mean_s: mean(&|r| f64::from(r.time_s)),
         inference_mean_ms: mean(&|r| f64::from(r.inference_ms)),
+        failures,
+        localization_ticks: ticks,
+        localization_mae_nodes: per_tick(&|r| r.localization.mean_abs_nodes),
+        localization_off_fraction: per_tick(&|r| r.localization.off_fraction),
     }
 }
 
@@ -433,9 +507,9 @@ fn checkpoint_section(md: &mut String, ckpt: &CheckpointId, rows: &[EvalRow]) {
     let mut tasks: Vec<&str> = rows.iter().map(|r| r.group.task.as_str()).collect();
     tasks.sort_by_key(|t| task_order(t));
     tasks.dedup();
-    let mut methods: Vec<(&str, WirePrior, u32)> =
-        rows.iter().map(|r| (r.group.scene.as_str(), r.group.prior, r.group.k)).collect();
-    methods.sort_by_key(|&(s, p, k)| (s, prior_order(p), k));
+    let mut methods: Vec<(&str, WirePrior, u32, EvalOracle)> =
+        rows.iter().map(|r| (r.group.scene.as_str(), r.group.prior, r.group.k, r.group.oracle)).collect();
+    methods.sort_by_key(|&(s, p, k, o)| (s, prior_order(p), k, o));
     methods.dedup();
     md.push_str(
         "### Table 1: path length of successful runs, collisions per trial, success rate\n\n| scene | method |",
@@ -448,16 +522,27 @@ fn checkpoint_section(md: &mut String, ckpt: &CheckpointId, rows: &[EvalRow]) {
     md.push_str(&"---|---|---|".repeat(tasks.len()));
     md.push('\n');
     let mut last_scene = None;
-    for &(scene, prior, k) in &methods {
+    for &(scene, prior, k, oracle) in &methods {
         let label = if last_scene == Some(scene) { String::new() } else { md_cell(&capitalised(scene)) };
         last_scene = Some(scene);
-        let g = EvalGroup { checkpoint: ckpt.clone(), scene: scene.into(), task: String::new(), prior, k, ddpm: false };
+        let g = EvalGroup {
+            checkpoint: ckpt.clone(),
+            scene: scene.into(),
+            task: String::new(),
+            prior,
+            k,
+            ddpm: false,
+            oracle,
+        };
         let _ = write!(md, "| {label} | {} |", g.method());
         for t in &tasks {
-            match rows
-                .iter()
-                .find(|r| r.group.scene == scene && r.group.prior == prior && r.group.k == k && r.group.task == *t)
-            {
+            match rows.iter().find(|r| {
+                r.group.scene == scene
+                    && r.group.prior == prior
+                    && r.group.k == k
+                    && r.group.oracle == oracle
+                    && r.group.task == *t
+            }) {
                 Some(r) => {
                     let _ = write!(md, " {} | {} | {} |", length_cell(r), coll_mean(r), succ_short(r));
                 }
@@ -470,11 +555,12 @@ fn checkpoint_section(md: &mut String, ckpt: &CheckpointId, rows: &[EvalRow]) {
     // Table 3: the prior alone against the bridge, per scene, task and prior.
     let pairs: Vec<(&EvalRow, &EvalRow)> = rows
         .iter()
-        .filter(|t| t.group.k > 0)
+        .filter(|t| t.group.k > 0 && t.group.oracle == EvalOracle::None)
         .filter_map(|t| {
             rows.iter()
                 .find(|s| {
                     s.group.k == 0
+                        && s.group.oracle == EvalOracle::None
                         && s.group.scene == t.group.scene
                         && s.group.task == t.group.task
                         && s.group.prior == t.group.prior
@@ -504,9 +590,10 @@ fn checkpoint_section(md: &mut String, ckpt: &CheckpointId, rows: &[EvalRow]) {
     md.push_str("\n### All groups\n\n");
     md.push_str(
         "| scene | task | method | episodes | errored | successes | success rate [95% CI] | collisions / trial | \
-         path length (m), successful | time (s) | inference (ms) |\n",
+         path length (m), successful | time (s) | inference (ms) | failures: lost / collision / timeout / error | \
+         localisation error (nodes), > 2 off |\n",
     );
-    md.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
+    md.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let g = &r.group;
         let rate = match (r.success_rate, r.success_ci95) {
@@ -516,9 +603,13 @@ fn checkpoint_section(md: &mut String, ckpt: &CheckpointId, rows: &[EvalRow]) {
         let coll = r.collisions.map_or_else(|| "n/a".into(), |c| format!("{:.2} ± {:.2}", c.mean, c.std));
         let len = r.path_length_m.map_or_else(|| "n/a".into(), |p| format!("{:.2} ± {:.2} (n={})", p.mean, p.std, p.n));
         let num = |v: Option<f64>, d: usize| v.map_or_else(|| "n/a".into(), |v| format!("{v:.d$}"));
+        let loc = match (r.localization_mae_nodes, r.localization_off_fraction) {
+            (Some(mae), Some(off)) => format!("{mae:.2}, {}%", pct(off, 0)),
+            _ => "n/a".into(),
+        };
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             md_cell(&capitalised(&g.scene)),
             md_cell(&g.task),
             g.method(),
@@ -529,18 +620,22 @@ fn checkpoint_section(md: &mut String, ckpt: &CheckpointId, rows: &[EvalRow]) {
             coll,
             len,
             num(r.time_mean_s, 1),
-            num(r.inference_mean_ms, 2)
+            num(r.inference_mean_ms, 2),
+            r.failures.cell(),
+            loc
         );
     }
     md.push('\n');
 }
 
 /// The [`EvalSummary`] of a set of results (one checkpoint's evaluation, for its manifest):
-/// duplicates counted once, errored episodes excluded. `mean_path_length_m` is over successful
+/// duplicates counted once, errored episodes and oracle runs excluded (an oracle replaces part of
+/// the policy, so its success is not the checkpoint's). `mean_path_length_m` is over successful
 /// runs, as in Table 1 (0 when none succeeded; `success_rate` is then 0 too).
 pub fn eval_summary(results: &[EvalResult]) -> EvalSummary {
     let (unique, _) = unique(results);
-    let ok: Vec<&EvalResult> = unique.into_iter().filter(|r| r.error.is_none()).collect();
+    let ok: Vec<&EvalResult> =
+        unique.into_iter().filter(|r| r.error.is_none() && r.oracle == EvalOracle::None).collect();
     let n = ok.len();
     let mean = |v: Vec<f64>| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
     EvalSummary {
@@ -629,6 +724,19 @@ pub(crate) mod tests {
             inference_ms: 4.0,
             trace: vec![],
             error: None,
+            oracle: EvalOracle::None,
+            outcome: match (success, coll) {
+                (true, _) => OutcomeClass::Success,
+                (false, 0) => OutcomeClass::Timeout,
+                (false, _) => OutcomeClass::Collision,
+            },
+            localization: navifleet_protocol::LocalizationStats {
+                ticks: 50,
+                mean_abs_nodes: 0.5,
+                max_abs_nodes: 3,
+                off_fraction: 0.1,
+                late_off_fraction: 0.0,
+            },
         }
     }
 
@@ -649,10 +757,12 @@ pub(crate) mod tests {
         // Errored on one worker, then run elsewhere: the clean result counts.
         let mut e = result(2, 1, "basic", 0, false, 0, 0.0);
         e.error = Some("scene missing".into());
+        e.outcome = OutcomeClass::Error;
         v.insert(4, e);
         // Errored everywhere: excluded, listed.
         let mut e = result(1, 5, "adaptation", 10, false, 0, 0.0);
         e.error = Some("simulator | failed\nbadly".into());
+        e.outcome = OutcomeClass::Error;
         e.worker = WorkerId::new("w2").unwrap();
         v.push(e.clone());
         v.push(e);
@@ -715,11 +825,11 @@ Success rate with its 95 % Wilson score interval in brackets; path length over s
 
 ### All groups
 
-| scene | task | method | episodes | errored | successes | success rate [95% CI] | collisions / trial | path length (m), successful | time (s) | inference (ms) |
-|---|---|---|---|---|---|---|---|---|---|---|
-| Indoor | basic | Gaussian prior alone (source) | 2 | 0 | 0 | 0.0% [0.0, 65.8] | 2.00 ± 1.00 | n/a | 20.0 | 4.00 |
-| Indoor | basic | Gaussian prior, k=10 | 4 | 0 | 3 | 75.0% [30.1, 95.4] | 1.00 ± 0.71 | 12.00 ± 1.63 (n=3) | 20.0 | 4.00 |
-| Indoor | adaptation | Gaussian prior, k=10 | 1 | 1 | 1 | 100.0% [20.7, 100.0] | 0.00 ± 0.00 | 8.00 ± 0.00 (n=1) | 20.0 | 4.00 |
+| scene | task | method | episodes | errored | successes | success rate [95% CI] | collisions / trial | path length (m), successful | time (s) | inference (ms) | failures: lost / collision / timeout / error | localisation error (nodes), > 2 off |
+|---|---|---|---|---|---|---|---|---|---|---|---|---|
+| Indoor | basic | Gaussian prior alone (source) | 2 | 0 | 0 | 0.0% [0.0, 65.8] | 2.00 ± 1.00 | n/a | 20.0 | 4.00 | 0 / 2 / 0 / 0 | 0.50, 10% |
+| Indoor | basic | Gaussian prior, k=10 | 4 | 0 | 3 | 75.0% [30.1, 95.4] | 1.00 ± 0.71 | 12.00 ± 1.63 (n=3) | 20.0 | 4.00 | 0 / 1 / 0 / 0 | 0.50, 10% |
+| Indoor | adaptation | Gaussian prior, k=10 | 1 | 1 | 1 | 100.0% [20.7, 100.0] | 0.00 ± 0.00 | 8.00 ± 0.00 (n=1) | 20.0 | 4.00 | 0 / 0 / 0 / 1 | 0.50, 10% |
 
 ## Errored episodes (excluded)
 
@@ -732,12 +842,129 @@ Success rate with its 95 % Wilson score interval in brackets; path length over s
         let csv = t.to_csv();
         let expected = format!(
             "{CSV_HEADER}\n\
-ckpt-a,indoor,basic,gaussian,0,Gaussian prior alone (source),2,0,0,0.000000,0.000000,0.657620,2.000000,1.000000,0,,,20.000000,4.000000\n\
-ckpt-a,indoor,basic,gaussian,10,\"Gaussian prior, k=10\",4,0,3,0.750000,0.300642,0.954413,1.000000,0.707107,3,12.000000,1.632993,20.000000,4.000000\n\
-ckpt-a,indoor,adaptation,gaussian,10,\"Gaussian prior, k=10\",1,1,1,1.000000,0.206549,1.000000,0.000000,0.000000,1,8.000000,0.000000,20.000000,4.000000\n"
+ckpt-a,indoor,basic,gaussian,0,Gaussian prior alone (source),2,0,0,0.000000,0.000000,0.657620,2.000000,1.000000,0,,,20.000000,4.000000,none,0,2,0,100,0.500000,0.100000\n\
+ckpt-a,indoor,basic,gaussian,10,\"Gaussian prior, k=10\",4,0,3,0.750000,0.300642,0.954413,1.000000,0.707107,3,12.000000,1.632993,20.000000,4.000000,none,0,1,0,200,0.500000,0.100000\n\
+ckpt-a,indoor,adaptation,gaussian,10,\"Gaussian prior, k=10\",1,1,1,1.000000,0.206549,1.000000,0.000000,0.000000,1,8.000000,0.000000,20.000000,4.000000,none,0,0,0,50,0.500000,0.100000\n"
         );
         assert_eq!(csv, expected, "\n--- got ---\n{csv}");
-        assert_eq!(CSV_HEADER.split(',').count(), 19);
+        assert_eq!(CSV_HEADER.split(',').count(), 26);
+        assert!(csv.lines().all(|l| l.split(',').count() == 26 + l.matches("\"").count() / 2), "{csv}");
+    }
+
+    /// The same routes driven three ways (k = 10): the policy, the policy with the true
+    /// localisation, the expert with the learned localisation.
+    fn oracle_fixture() -> Vec<EvalResult> {
+        let with = |eval: u64, episode: u32, oracle: EvalOracle, outcome: OutcomeClass, ticks: u32, mae: f32| {
+            let mut r = result(eval, episode, "basic", 10, outcome == OutcomeClass::Success, 0, 10.0);
+            r.oracle = oracle;
+            r.outcome = outcome;
+            r.collisions = u32::from(outcome == OutcomeClass::Collision);
+            r.localization.ticks = ticks;
+            r.localization.mean_abs_nodes = mae;
+            r.localization.max_abs_nodes = 9;
+            r.localization.off_fraction = if mae > 2.0 { 1.0 } else { 0.0 };
+            r
+        };
+        use EvalOracle as O;
+        use OutcomeClass as C;
+        vec![
+            with(1, 0, O::None, C::Success, 10, 0.0),
+            with(1, 1, O::None, C::Lost, 30, 4.0),
+            with(1, 2, O::None, C::Lost, 30, 4.0),
+            with(1, 3, O::None, C::Timeout, 10, 0.0),
+            with(2, 0, O::TrueLocalisation, C::Success, 10, 0.0),
+            with(2, 1, O::TrueLocalisation, C::Success, 10, 0.0),
+            with(2, 2, O::TrueLocalisation, C::Success, 10, 0.0),
+            with(2, 3, O::TrueLocalisation, C::Collision, 10, 0.0),
+            with(3, 0, O::ExpertActions, C::Success, 10, 0.0),
+            with(3, 1, O::ExpertActions, C::Lost, 30, 4.0),
+            with(3, 2, O::ExpertActions, C::Success, 10, 0.0),
+            with(3, 3, O::ExpertActions, C::Lost, 30, 4.0),
+        ]
+    }
+
+    #[test]
+    fn oracle_rows_and_the_failure_breakdown_render() {
+        let t = EvalTable::from_results(&oracle_fixture());
+        let rows: Vec<(EvalOracle, String, u32, FailureCounts)> =
+            t.rows.iter().map(|r| (r.group.oracle, r.group.method(), r.successes, r.failures)).collect();
+        let counts = |lost, collision, timeout| FailureCounts { lost, collision, timeout, error: 0 };
+        assert_eq!(
+            rows,
+            [
+                (EvalOracle::None, "Gaussian prior, k=10".to_owned(), 1, counts(2, 0, 1)),
+                (
+                    EvalOracle::TrueLocalisation,
+                    "Gaussian prior, k=10 + true localisation (oracle)".to_owned(),
+                    3,
+                    counts(0, 1, 0)
+                ),
+                (
+                    EvalOracle::ExpertActions,
+                    "Expert actions + learned localisation (oracle)".to_owned(),
+                    2,
+                    counts(2, 0, 0)
+                ),
+            ]
+        );
+        // Tick-weighted: (10·0 + 30·4 + 30·4 + 10·0) / 80 ticks.
+        let policy = &t.rows[0];
+        assert_eq!(policy.localization_ticks, 80);
+        assert!((policy.localization_mae_nodes.unwrap() - 3.0).abs() < 1e-9);
+        assert!((policy.localization_off_fraction.unwrap() - 0.75).abs() < 1e-9);
+
+        let md = t.to_markdown("oracles");
+        // Table 1 has a line per row, the oracle rows labelled.
+        assert!(md.contains("| Indoor | Gaussian prior, k=10 | 10.00 ± 0.00 | 0.00 | 25% [5, 70] |"), "{md}");
+        assert!(
+            md.contains(
+                "|  | Gaussian prior, k=10 + true localisation (oracle) | 10.00 ± 0.00 | 0.25 | 75% [30, 95] |"
+            ),
+            "{md}"
+        );
+        assert!(
+            md.contains("|  | Expert actions + learned localisation (oracle) | 10.00 ± 0.00 | 0.00 | 50% [15, 85] |"),
+            "{md}"
+        );
+        // The full table carries the breakdown and the localisation error.
+        assert!(md.contains("| 2 / 0 / 1 / 0 | 3.00, 75% |"), "{md}");
+        assert!(md.contains("| Expert actions + learned localisation (oracle) | 4 | 0 | 2 | "), "{md}");
+        assert!(md.contains("| 0 / 1 / 0 / 0 | 0.00, 0% |"), "{md}");
+        assert!(md.contains("| 2 / 0 / 0 / 0 | 3.00, 75% |"), "{md}");
+        assert!(!md.contains("Table 3"), "no source row, no Table 3: {md}");
+        let csv = t.to_csv();
+        assert!(csv.contains(",none,2,0,1,80,3.000000,0.750000\n"), "{csv}");
+        assert!(csv.contains(",true_localisation,0,1,0,40,0.000000,0.000000\n"), "{csv}");
+        assert!(csv.contains(",expert_actions,2,0,0,80,3.000000,0.750000\n"), "{csv}");
+
+        // Oracle runs diagnose the checkpoint; they never score it.
+        let s = eval_summary(&oracle_fixture());
+        assert_eq!(s.episodes, 4);
+        assert!((s.success_rate - 0.25).abs() < 1e-6);
+    }
+
+    /// Oracle twins of the source and bridge rows: Table 3 pairs only the policy's own rows.
+    #[test]
+    fn table_3_ignores_oracle_rows() {
+        let mut results = fixture();
+        for (eval, k) in [(8, 0), (9, 10)] {
+            let mut twin = result(eval, 0, "basic", k, true, 0, 4.0);
+            twin.oracle = EvalOracle::TrueLocalisation;
+            results.push(twin);
+        }
+        let md = EvalTable::from_results(&results).to_markdown("t");
+        let table3: Vec<&str> = md
+            .lines()
+            .skip_while(|l| !l.starts_with("### Table 3"))
+            .take_while(|l| !l.starts_with("### All groups"))
+            .filter(|l| l.starts_with("| Indoor"))
+            .collect();
+        assert_eq!(
+            table3,
+            ["| Indoor | basic | Gaussian prior | n/a / 2.00 / 0% [0, 66] | 10 | 12.00 ± 1.63 / 1.00 / 75% [30, 95] |"]
+        );
+        assert!(md.contains("| Gaussian prior alone (source) + true localisation (oracle) |"), "{md}");
+        assert!(md.contains("| Gaussian prior, k=10 + true localisation (oracle) |"), "{md}");
     }
 
     #[test]

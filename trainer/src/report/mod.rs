@@ -13,6 +13,7 @@
 //! a crash never leaves a half-written report where a reader expects a complete one.
 
 pub mod chart;
+pub mod diagnostics;
 pub mod eval_table;
 pub mod metrics_log;
 pub mod trajectories;

@@ -31,7 +31,7 @@ use burn::tensor::{Bytes, Device};
 use navifleet_policy::checkpoint::{FORMAT_VERSION, PolicySidecar, encode_policy_blob};
 use navifleet_policy::losses::{cvae_loss, training_loss};
 use navifleet_policy::prior::cvae::{Cvae, KlSchedule};
-use navifleet_policy::{NaviBridge, PolicyConfig, PriorKind};
+use navifleet_policy::{NaviBridge, Policy, PolicyConfig, PriorKind};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -98,6 +98,14 @@ pub trait Hooks {
     /// Checked between steps: true asks the loop to save its state and return.
     fn should_stop(&mut self) -> bool {
         false
+    }
+    /// Whether the host wants to measure the weights after this policy step ([`Hooks::diagnose`]).
+    fn wants_diagnostics(&self, _global_step: u64, _last: bool) -> bool {
+        false
+    }
+    /// Held-out diagnostics of the weights as they would be published now.
+    fn diagnose(&mut self, _global_step: u64, _policy: &Policy) -> Result<()> {
+        Ok(())
     }
 }
 
@@ -278,6 +286,12 @@ impl Trainer {
         Ok(Snapshot { progress: self.progress.clone(), files })
     }
 
+    /// The current weights (the EMA when enabled) as an inference policy, as they would be published.
+    pub fn current_policy(&self) -> Result<Policy> {
+        let model = if self.cfg.ema.enabled { self.ema.model.clone() } else { self.model.valid() };
+        Ok(Policy::new(self.policy.clone(), model, self.cvae.as_ref().map(|c| c.valid()))?)
+    }
+
     /// The policy blob of the current weights (the EMA when enabled), as published.
     pub fn policy_blob(&self) -> Result<Vec<u8>> {
         let sidecar = PolicySidecar {
@@ -331,6 +345,9 @@ impl Trainer {
                     hooks.save_state(&self.snapshot()?)?;
                 }
                 Stage::Policy => {
+                    if hooks.wants_diagnostics(self.progress.global_step, true) {
+                        hooks.diagnose(self.progress.global_step, &self.current_policy()?)?;
+                    }
                     let published = self.progress.last_checkpoint.is_some()
                         && self.progress.last_published_step == self.progress.global_step;
                     if !published {
@@ -383,6 +400,11 @@ impl Trainer {
                 let every = self.cfg.train.publish_every_steps;
                 if self.progress.stage == Stage::Policy && every > 0 && s.is_multiple_of(every) {
                     self.publish(hooks, "steps")?;
+                }
+                if self.progress.stage == Stage::Policy
+                    && hooks.wants_diagnostics(self.progress.global_step, max_reached)
+                {
+                    hooks.diagnose(self.progress.global_step, &self.current_policy()?)?;
                 }
                 if max_reached {
                     break;

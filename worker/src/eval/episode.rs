@@ -2,6 +2,12 @@
 //! paper's topological-map loop ([`navifleet_policy::navigate::TopoNavigator`]), scored as an
 //! [`EvalResult`].
 //!
+//! With an oracle ([`EvalOracle`]) one part of the policy is replaced by ground truth: the
+//! true-localisation oracle places the navigator at the map node nearest the exact pose
+//! ([`TopoNavigator::step_at_node`]); the expert-actions oracle keeps the learned localisation
+//! ([`TopoNavigator::localize_step`]) and drives to its sub-goal node with the simulator's planner
+//! and path follower (`ExpertDrive`). Every episode is classified by [`super::diagnosis`].
+//!
 //! [`run_episode`] is blocking, does no networking and never panics on bad input: an unknown
 //! scene or task name, a task that cannot be sampled, a simulator or policy error all come back
 //! as a result with `error: Some(reason)`. The distributed job loop calls it from a blocking
@@ -15,14 +21,17 @@ use navifleet_policy::Policy;
 use navifleet_policy::config::PriorKind;
 use navifleet_policy::navigate::{NavigatorConfig, TopoNavigator};
 use navifleet_protocol::{
-    CheckpointId, EvalEpisodeSpec, EvalJob, EvalResult, MAX_TEXT_LEN, MAX_TRACE_POINTS, WirePrior, WorkerId,
+    CheckpointId, EvalEpisodeSpec, EvalJob, EvalOracle, EvalResult, MAX_TEXT_LEN, MAX_TRACE_POINTS, OutcomeClass,
+    WirePrior, WorkerId,
 };
 use navifleet_sim::{
-    Command, Controller, EpisodeRunner, Observation, SceneKind, SimConfig, Task, TaskKind, TaskSampler, Termination,
+    Command, Controller, EpisodeRunner, Expert, ExpertConfig, Observation, Planner, Point, RobotConfig, SceneKind,
+    SimConfig, Task, TaskKind, TaskSampler, Termination,
 };
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
+use super::diagnosis::{Ending, classify, localization_stats, true_closest_node};
 use super::frames::FrameTransform;
 
 /// The job-level settings every episode of a job shares, plus who runs it.
@@ -47,6 +56,20 @@ pub struct EpisodeParams {
     /// JPEG round trip of each camera frame at this quality, as the training recordings had; `None`
     /// feeds rendered frames losslessly (see [`FrameTransform`]).
     pub jpeg_quality: Option<u8>,
+    /// What is replaced with ground truth (none: the policy alone).
+    pub oracle: EvalOracle,
+    /// Overrides of the navigation loop's defaults (`eval-local` tuning; jobs use the defaults,
+    /// which are the fleet agent's).
+    pub navigator: NavigatorOverrides,
+}
+
+/// Navigation-loop settings an `eval-local` run may change from [`NavigatorConfig::default`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct NavigatorOverrides {
+    /// Map nodes looked at behind the closest one.
+    pub radius: Option<usize>,
+    /// The goal latch's distance confirmation ([`NavigatorConfig::goal_stop_distance`]).
+    pub goal_stop_distance: Option<f64>,
 }
 
 impl EpisodeParams {
@@ -62,6 +85,8 @@ impl EpisodeParams {
             num_samples: job.num_samples,
             max_steps: job.max_steps,
             jpeg_quality: (job.jpeg_quality > 0).then_some(job.jpeg_quality),
+            oracle: job.oracle,
+            navigator: NavigatorOverrides::default(),
         }
     }
 }
@@ -101,8 +126,9 @@ pub fn parse_task(name: &str) -> Result<TaskKind> {
     }
 }
 
-/// A result for `spec` with every metric zero and no error: what [`run_episode`] fills in, and
-/// what the job loop turns into an errored result when an episode cannot run at all.
+/// A result for `spec` with every metric zero, no error and the class `error` (nothing ran yet):
+/// what [`run_episode`] fills in, and what the job loop turns into an errored result when an
+/// episode cannot run at all.
 pub fn blank_result(spec: &EvalEpisodeSpec, params: &EpisodeParams) -> EvalResult {
     EvalResult {
         eval: params.eval,
@@ -126,6 +152,9 @@ pub fn blank_result(spec: &EvalEpisodeSpec, params: &EpisodeParams) -> EvalResul
         inference_ms: 0.0,
         trace: Vec::new(),
         error: None,
+        oracle: params.oracle,
+        outcome: OutcomeClass::Error,
+        localization: Default::default(),
     }
 }
 
@@ -157,6 +186,14 @@ pub fn run_episode(policy: &Policy, sim: &SimConfig, spec: &EvalEpisodeSpec, par
             result.inference_ms = run.inference_ms;
             result.trace = subsample(&run.points, MAX_TRACE_POINTS);
             result.error = run.error.map(|e| one_line(&e));
+            result.localization = localization_stats(&run.abs_errors);
+            let ending = Ending {
+                error: result.error.is_some(),
+                success: result.success,
+                collisions: m.collisions,
+                stuck_in_contact: m.termination == Termination::Stuck && run.ended_in_contact,
+            };
+            result.outcome = classify(&ending, &run.abs_errors);
         }
         Err(e) => result.error = Some(one_line(&e)),
     }
@@ -172,6 +209,10 @@ struct Driven {
     points: Vec<[f64; 2]>,
     inference_ms: f32,
     step_capped: bool,
+    /// |localised node − true node| of every tick that localised, in order.
+    abs_errors: Vec<u32>,
+    /// The bumper was pressed at the last control tick.
+    ended_in_contact: bool,
     /// The first error inside the control loop (the episode was then ended early).
     error: Option<anyhow::Error>,
 }
@@ -209,6 +250,11 @@ fn drive(policy: &Policy, sim: &SimConfig, spec: &EvalEpisodeSpec, params: &Epis
         max_w: robot.max_w,
         ..NavigatorConfig::default()
     };
+    let cfg = NavigatorConfig {
+        radius: params.navigator.radius.unwrap_or(cfg.radius),
+        goal_stop_distance: params.navigator.goal_stop_distance.or(cfg.goal_stop_distance),
+        ..cfg
+    };
     let nav = TopoNavigator::new(policy.clone(), &node_refs, cfg).context("setting up the navigator")?;
     if sim.camera.width * 3 != sim.camera.height * 4 {
         tracing::debug!(
@@ -224,22 +270,108 @@ fn drive(policy: &Policy, sim: &SimConfig, spec: &EvalEpisodeSpec, params: &Epis
     if step_capped {
         setup.time_limit_s = cap_s;
     }
-    let mut controller = NavController::new(nav, transform, spec.seed);
+    let node_points: Vec<Point> = map.nodes.iter().map(|n| n.pose.point()).collect();
+    let mode = match params.oracle {
+        EvalOracle::None => Drive::Policy,
+        EvalOracle::TrueLocalisation => Drive::TrueLocalisation,
+        EvalOracle::ExpertActions => Drive::ExpertActions(Box::new(
+            ExpertDrive::new(&task, sim, node_points.clone(), spec.seed)
+                .with_context(|| format!("planning in {what} for the expert-actions oracle"))?,
+        )),
+    };
+    let mut controller = NavController::new(nav, transform, spec.seed).with_oracle(mode, node_points);
     let mut runner = EpisodeRunner::new(&sim.robot, &sim.camera, &sim.runner)?;
     let episode = runner.run(&task.scene, &setup, &mut controller).with_context(|| format!("running {what}"))?;
     Ok(Driven {
         points: episode.trajectory.points(),
         step_capped,
         inference_ms: controller.mean_inference_ms(),
+        abs_errors: controller.abs_errors,
+        ended_in_contact: controller.last_bumper,
         error: controller.error,
         metrics: episode.metrics,
     })
+}
+
+/// Where a tick's localisation and action come from.
+enum Drive {
+    /// The policy alone ([`TopoNavigator::step`]).
+    Policy,
+    /// The true node, then the policy's action ([`TopoNavigator::step_at_node`]).
+    TrueLocalisation,
+    /// The learned localisation ([`TopoNavigator::localize_step`]), then the expert's action
+    /// (boxed: the planner's grid handles are large, the other modes carry nothing).
+    ExpertActions(Box<ExpertDrive>),
+}
+
+/// The expert-actions oracle's driver: the simulator's planner over the episode world (it knows
+/// the adaptation obstacles, as the demonstrating expert does) and its path follower, heading for
+/// the map node the learned localisation chose as the sub-goal. It replans only when the sub-goal
+/// changes, so between changes it follows one path like the demonstrating expert.
+struct ExpertDrive {
+    planner: Planner,
+    robot: RobotConfig,
+    expert: ExpertConfig,
+    nodes: Vec<Point>,
+    seed: u64,
+    /// The sub-goal the current path was planned for, and its follower (`None`: no node from
+    /// the sub-goal on could be reached, so the robot stops and the episode fails as it would).
+    current: Option<(usize, Option<Expert>)>,
+}
+
+impl ExpertDrive {
+    fn new(task: &Task, sim: &SimConfig, nodes: Vec<Point>, seed: u64) -> Result<Self> {
+        Ok(Self {
+            planner: Planner::new(&task.scene, sim.robot.radius_m, &sim.planner)?,
+            robot: sim.robot.clone(),
+            // A clean expert: steering noise would blur the localisation's share of a failure.
+            expert: ExpertConfig { noise_std_rad_s: 0.0, ..sim.expert.clone() },
+            nodes,
+            seed,
+            current: None,
+        })
+    }
+
+    /// The expert's command towards map node `subgoal` from the observed pose.
+    fn command(&mut self, subgoal: usize, obs: &Observation<'_>) -> Command {
+        if self.current.as_ref().map(|(n, _)| *n) != Some(subgoal) {
+            let follower = self.follower(subgoal, obs.odometry.point());
+            self.current = Some((subgoal, follower));
+        }
+        match &mut self.current {
+            Some((_, Some(expert))) => expert.act(obs),
+            _ => Command::default(),
+        }
+    }
+
+    /// A path follower from `from` to node `subgoal`, or to the first later node that can be
+    /// reached (an adaptation obstacle may stand on a node's pose).
+    fn follower(&self, subgoal: usize, from: Point) -> Option<Expert> {
+        let goal = self.nodes.len().saturating_sub(1);
+        (subgoal..self.nodes.len()).find_map(|i| {
+            let path = self.planner.plan(from, self.nodes[i]).ok()?;
+            // Slowing down belongs at the goal only; before it, sub-goals keep moving ahead.
+            let slowdown = if i == goal { self.expert.goal_slowdown_m } else { 0.0 };
+            let cfg = ExpertConfig { goal_slowdown_m: slowdown, ..self.expert.clone() };
+            if i != subgoal {
+                tracing::debug!(
+                    subgoal,
+                    reached_for = i,
+                    "sub-goal node unreachable; the expert heads for a later one"
+                );
+            }
+            Some(Expert::new(&path, &self.robot, &cfg, self.seed))
+        })
+    }
 }
 
 /// The simulator's [`Controller`] around a [`TopoNavigator`]. `act` cannot fail, so the first
 /// error (a bad frame, a policy error, a non-finite action) is kept here and every later tick
 /// commands a stop without calling the policy; the runner's stuck detector then ends the episode
 /// within `runner.stuck_window_s` of simulated time (renders only, no inference).
+///
+/// Every tick that localised also records how far the navigator's node was from the node nearest
+/// the exact pose, for the episode's diagnosis.
 struct NavController {
     nav: TopoNavigator,
     transform: FrameTransform,
@@ -247,21 +379,69 @@ struct NavController {
     error: Option<anyhow::Error>,
     inference: Duration,
     inferred: u32,
+    drive: Drive,
+    /// Map node positions (the truth the localisation is compared with).
+    nodes: Vec<Point>,
+    abs_errors: Vec<u32>,
+    last_bumper: bool,
 }
 
 impl NavController {
     fn new(nav: TopoNavigator, transform: FrameTransform, seed: u64) -> Self {
-        Self { nav, transform, rng: StdRng::seed_from_u64(seed), error: None, inference: Duration::ZERO, inferred: 0 }
+        Self {
+            nav,
+            transform,
+            rng: StdRng::seed_from_u64(seed),
+            error: None,
+            inference: Duration::ZERO,
+            inferred: 0,
+            drive: Drive::Policy,
+            nodes: Vec::new(),
+            abs_errors: Vec::new(),
+            last_bumper: false,
+        }
+    }
+
+    /// Drives with `drive`, comparing the localisation with the nearest of `nodes` (the map's
+    /// node positions; without them no error is recorded).
+    fn with_oracle(self, drive: Drive, nodes: Vec<Point>) -> Self {
+        Self { drive, nodes, ..self }
     }
 
     fn try_act(&mut self, obs: &Observation<'_>) -> Result<Command> {
+        self.last_bumper = obs.bumper;
         let frame = self.transform.apply(obs.image, obs.width, obs.height)?;
-        let step = self.nav.step(&frame, &mut self.rng)?;
+        let truth = true_closest_node(&self.nodes, obs.odometry.point());
+        let (step, command) = match &mut self.drive {
+            Drive::Policy => {
+                let s = self.nav.step(&frame, &mut self.rng)?;
+                let c = Command { v: s.command.v, w: s.command.w };
+                (s, c)
+            }
+            Drive::TrueLocalisation => {
+                let s = self.nav.step_at_node(&frame, truth, &mut self.rng)?;
+                let c = Command { v: s.command.v, w: s.command.w };
+                (s, c)
+            }
+            Drive::ExpertActions(expert) => {
+                let s = self.nav.localize_step(&frame)?;
+                // Stopped like the navigator once it latched the goal (or while it waits).
+                let c = if s.inferred && !s.reached_goal {
+                    expert.command(s.subgoal_node, obs)
+                } else {
+                    Command::default()
+                };
+                (s, c)
+            }
+        };
         if step.inferred {
             self.inference += step.inference_time;
             self.inferred += 1;
+            if !self.nodes.is_empty() {
+                self.abs_errors.push(u32::try_from(step.closest_node.abs_diff(truth)).unwrap_or(u32::MAX));
+            }
         }
-        Ok(Command { v: step.command.v, w: step.command.w })
+        Ok(command)
     }
 
     /// Mean wall time of the steps that ran the policy, in milliseconds (0 if none did).
@@ -346,6 +526,8 @@ mod tests {
             num_samples: 2,
             max_steps,
             jpeg_quality: None,
+            oracle: EvalOracle::None,
+            navigator: NavigatorOverrides::default(),
         }
     }
 
@@ -377,6 +559,93 @@ mod tests {
         // The same spec again: the same episode (inference time is a wall clock).
         let again = run_episode(&p, &sim, &spec("indoor", "basic", 0), &params(6));
         assert_eq!(EvalResult { inference_ms: 0.0, ..again }, EvalResult { inference_ms: 0.0, ..r });
+    }
+
+    /// Every inferred tick is compared with the truth and every episode gets a class that agrees
+    /// with its flags.
+    #[test]
+    fn the_policy_run_is_diagnosed() {
+        let (p, sim) = (policy(), small_sim());
+        let r = run_episode(&p, &sim, &spec("indoor", "basic", 1), &params(8));
+        assert_eq!(r.error, None);
+        r.validate().unwrap();
+        assert_eq!(r.oracle, EvalOracle::None);
+        // The default context fill infers from the first tick; random weights stop at most at the goal.
+        assert!(r.localization.ticks >= 1 && r.localization.ticks <= r.steps, "{r:?}");
+        let l = &r.localization;
+        assert!(l.mean_abs_nodes >= 0.0 && l.mean_abs_nodes <= l.max_abs_nodes as f32 + 1e-6, "{l:?}");
+        if r.success {
+            assert_eq!(r.outcome, OutcomeClass::Success);
+        } else {
+            assert!(matches!(r.outcome, OutcomeClass::Lost | OutcomeClass::Collision | OutcomeClass::Timeout), "{r:?}");
+        }
+        // Errors are classified as such, before anything else.
+        let bad = run_episode(&p, &sim, &spec("moon", "basic", 0), &params(4));
+        assert_eq!((bad.outcome, bad.localization.ticks), (OutcomeClass::Error, 0));
+        bad.validate().unwrap();
+    }
+
+    /// With the true localisation the navigator is exactly where the truth says, so the
+    /// localisation error is zero on every tick and the episode can never be `lost`.
+    #[test]
+    fn the_true_localisation_oracle_has_no_localisation_error() {
+        let (p, sim) = (policy(), small_sim());
+        let oracle = EpisodeParams { oracle: EvalOracle::TrueLocalisation, ..params(8) };
+        let r = run_episode(&p, &sim, &spec("indoor", "basic", 1), &oracle);
+        assert_eq!(r.error, None, "{r:?}");
+        r.validate().unwrap();
+        assert_eq!(r.oracle, EvalOracle::TrueLocalisation);
+        assert!(r.localization.ticks >= 1, "{r:?}");
+        assert_eq!(
+            (r.localization.mean_abs_nodes, r.localization.max_abs_nodes, r.localization.off_fraction),
+            (0.0, 0, 0.0),
+            "{r:?}"
+        );
+        assert_ne!(r.outcome, OutcomeClass::Lost);
+        assert!(r.inference_ms > 0.0);
+        // Reproducible like the normal run.
+        let again = run_episode(&p, &sim, &spec("indoor", "basic", 1), &oracle);
+        assert_eq!(EvalResult { inference_ms: 0.0, ..again }, EvalResult { inference_ms: 0.0, ..r });
+    }
+
+    /// The expert-actions oracle runs the learned localisation (its error is measured) and drives
+    /// with the expert; the expert part alone, always sent to the goal node, reaches the goal.
+    #[test]
+    fn the_expert_actions_oracle_localises_and_the_expert_drives() {
+        let (p, sim) = (policy(), small_sim());
+        let oracle = EpisodeParams { oracle: EvalOracle::ExpertActions, ..params(8) };
+        let r = run_episode(&p, &sim, &spec("indoor", "basic", 2), &oracle);
+        assert_eq!(r.error, None, "{r:?}");
+        r.validate().unwrap();
+        assert_eq!(r.oracle, EvalOracle::ExpertActions);
+        assert!(r.localization.ticks >= 1 && r.inference_ms > 0.0, "{r:?}");
+
+        struct ToNode(ExpertDrive, usize);
+        impl Controller for ToNode {
+            fn needs_images(&self) -> bool {
+                false
+            }
+            fn act(&mut self, obs: &Observation<'_>) -> Command {
+                self.0.command(self.1, obs)
+            }
+        }
+        // An adaptation task (obstacles on the route the expert must plan around) needs a longer
+        // route than the short-episode config gives; the expert run renders nothing, so it is cheap.
+        let sim = SimConfig::from_text(
+            "[tasks]\nroute_length_m = [12.0, 20.0]\n[camera]\nwidth = 64\nheight = 48\n",
+            FileFormat::Toml,
+        )
+        .unwrap();
+        let sampler = TaskSampler::new(SceneKind::Indoor, 1, &sim).unwrap();
+        let task = (0..20)
+            .find_map(|seed| Task::prepare(&sampler.sample(TaskKind::Adaptation, seed).ok()?, &sim).ok())
+            .unwrap();
+        let nodes: Vec<Point> = task.topomap.nodes.iter().map(|n| n.pose.point()).collect();
+        let goal = nodes.len() - 1;
+        let mut to_goal = ToNode(ExpertDrive::new(&task, &sim, nodes, 0).unwrap(), goal);
+        let run = task.run(&mut to_goal, &sim).unwrap();
+        assert!(run.metrics.success, "{:?}", run.metrics);
+        assert_eq!(to_goal.0.current.as_ref().map(|(n, e)| (*n, e.is_some())), Some((goal, true)));
     }
 
     #[test]
@@ -458,12 +727,13 @@ mod tests {
             max_steps: 100,
             sim_config: String::new(),
             jpeg_quality: 90,
+            oracle: EvalOracle::ExpertActions,
             episodes: vec![spec("indoor", "basic", 0)],
             deadline_ms: 1000,
         };
         let p = EpisodeParams::from_job(&job, WorkerId::new("w").unwrap());
         assert_eq!((p.eval, p.job, p.k, p.num_samples, p.max_steps, p.prior), (1, 2, 4, 8, 100, WirePrior::Rule));
-        assert_eq!(p.jpeg_quality, Some(90));
+        assert_eq!((p.jpeg_quality, p.oracle), (Some(90), EvalOracle::ExpertActions));
         let lossless = EpisodeParams::from_job(&EvalJob { jpeg_quality: 0, ..job }, WorkerId::new("w").unwrap());
         assert_eq!(lossless.jpeg_quality, None);
     }

@@ -3,7 +3,8 @@
 //! | file | concept |
 //! |---|---|
 //! | `mod.rs` | `eval-local`: flags, the loop over seeds with a progress bar, JSONL output, the report |
-//! | [`episode`] | [`run_episode`]: one [`EvalEpisodeSpec`] → one [`EvalResult`], no networking |
+//! | [`episode`] | [`run_episode`]: one [`EvalEpisodeSpec`] → one [`EvalResult`], no networking; the oracles |
+//! | [`diagnosis`] | localisation error against the exact pose, the episode's failure class |
 //! | [`frames`] | camera frames → model inputs with the training transform |
 //! | [`net`] | the job loop inside `serve`: eval token, jobs, verified checkpoint fetch, results |
 //!
@@ -11,6 +12,7 @@
 //! the checkpoint from a folder instead of the fetcher and results on stdout / in a file instead
 //! of on the network.
 
+pub mod diagnosis;
 pub mod episode;
 mod frames;
 pub mod net;
@@ -26,12 +28,12 @@ use anyhow::{Context, Result, bail};
 use navifleet_policy::checkpoint::load_policy;
 use navifleet_policy::config::PriorKind;
 use navifleet_policy::device::DeviceSpec;
-use navifleet_protocol::{CheckpointId, EvalEpisodeSpec, EvalResult, WorkerId};
+use navifleet_protocol::{CheckpointId, EvalEpisodeSpec, EvalOracle, EvalResult, OutcomeClass, WorkerId};
 use navifleet_sim::SceneKind;
 
 use crate::progress;
 use crate::simargs::{ImageSize, SceneArg, SimArgs, TaskArg};
-use episode::{EpisodeParams, run_episode, wire_prior};
+use episode::{EpisodeParams, NavigatorOverrides, run_episode, wire_prior};
 
 /// Most episodes one `eval-local` run takes (the distributed job's limit).
 const MAX_EPISODES: u64 = navifleet_protocol::MAX_JOB_EPISODES as u64;
@@ -39,9 +41,17 @@ const MAX_EPISODES: u64 = navifleet_protocol::MAX_JOB_EPISODES as u64;
 /// Flags of `eval-local`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalLocalArgs {
-    /// Policy folder written by `navifleet_policy::checkpoint::save_policy` (policy.json + weights).
-    #[arg(long, value_name = "DIR", env = "NAVIFLEET_EVAL_POLICY")]
+    /// Policy folder written by `navifleet_policy::checkpoint::save_policy` (policy.json +
+    /// weights), or a checkpoint blob from a store (`<store>/<id>/blob`).
+    #[arg(long, value_name = "PATH", env = "NAVIFLEET_EVAL_POLICY")]
     pub policy: PathBuf,
+    /// Map nodes the navigator looks at behind its closest node (default: the navigator's, 4).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=1000), env = "NAVIFLEET_EVAL_RADIUS")]
+    pub radius: Option<u32>,
+    /// Latch the goal only when the distance head also puts the goal node within this many
+    /// steps (default: the navigator's).
+    #[arg(long, env = "NAVIFLEET_EVAL_GOAL_STOP_DISTANCE")]
+    pub goal_stop_distance: Option<f64>,
     /// Scene family.
     #[arg(long, value_enum, default_value_t = SceneArg::Indoor, env = "NAVIFLEET_EVAL_SCENE")]
     pub scene: SceneArg,
@@ -76,6 +86,11 @@ pub struct EvalLocalArgs {
     /// Inference device: flex (CPU), or tch / tch-cuda:N / cuda:N where compiled in.
     #[arg(long, default_value = "flex", env = "NAVIFLEET_EVAL_DEVICE")]
     pub device: DeviceSpec,
+    /// Replace one part of the policy with ground truth: `true-localisation` (the policy's
+    /// actions from the map node nearest the exact pose) or `expert-actions` (the learned
+    /// localisation, the expert driving to its sub-goal), to see which part fails.
+    #[arg(long, value_enum, default_value_t = OracleArg::None, env = "NAVIFLEET_EVAL_ORACLE")]
+    pub oracle: OracleArg,
     /// Write every result as one JSON line (the wire's `EvalResult`) to this file.
     #[arg(long, value_name = "FILE", env = "NAVIFLEET_EVAL_OUT")]
     pub out: Option<PathBuf>,
@@ -88,6 +103,28 @@ pub struct EvalLocalArgs {
     /// Simulator settings.
     #[command(flatten)]
     pub sim: SimArgs,
+}
+
+/// `--oracle` values (the wire's [`EvalOracle`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OracleArg {
+    /// The policy alone.
+    None,
+    /// True localisation, the policy's actions.
+    #[value(alias = "true-localization")]
+    TrueLocalisation,
+    /// The learned localisation, the expert's actions.
+    ExpertActions,
+}
+
+impl From<OracleArg> for EvalOracle {
+    fn from(o: OracleArg) -> Self {
+        match o {
+            OracleArg::None => EvalOracle::None,
+            OracleArg::TrueLocalisation => EvalOracle::TrueLocalisation,
+            OracleArg::ExpertActions => EvalOracle::ExpertActions,
+        }
+    }
 }
 
 /// Task seeds as a half-open range.
@@ -151,6 +188,14 @@ impl fmt::Display for EvalLocalReport {
             mean(&|r| f64::from(r.inference_ms)),
             self.seconds
         )?;
+        let count = |c: OutcomeClass| self.results.iter().filter(|r| r.outcome == c).count();
+        write!(
+            f,
+            "; failures: {} lost, {} collision, {} timeout",
+            count(OutcomeClass::Lost),
+            count(OutcomeClass::Collision),
+            count(OutcomeClass::Timeout)
+        )?;
         if let Some(p) = &self.out {
             write!(f, " -> {}", p.display())?;
         }
@@ -164,14 +209,19 @@ fn episode_line(r: &EvalResult) -> String {
     match &r.error {
         Some(e) => format!("{head}: error: {e}"),
         None => format!(
-            "{head}: {} ({}), {:.1} m, {} collisions, {} steps, {:.1} m to goal, {:.1} ms/step",
+            "{head}: {} ({}, {}), {:.1} m, {} collisions, {} steps, {:.1} m to goal, {:.1} ms/step, \
+             localisation off by {:.2} nodes on average ({:.0}% of ticks > {})",
             if r.success { "success" } else { "failure" },
+            r.outcome.name(),
             r.termination,
             r.path_length_m,
             r.collisions,
             r.steps,
             r.final_goal_distance_m,
-            r.inference_ms
+            r.inference_ms,
+            r.localization.mean_abs_nodes,
+            100.0 * r.localization.off_fraction,
+            navifleet_protocol::LOST_ERROR_NODES
         ),
     }
 }
@@ -184,8 +234,13 @@ pub fn run(args: &EvalLocalArgs) -> Result<EvalLocalReport> {
     sim.camera.height = args.image_size.height;
     sim.validate().context("invalid simulator settings (check --image-size and --sim-config)")?;
     let device = args.device.device()?;
-    let (sidecar, policy) =
-        load_policy(&args.policy, &device).with_context(|| format!("loading the policy {}", args.policy.display()))?;
+    let (sidecar, policy) = if args.policy.is_file() {
+        let blob = std::fs::read(&args.policy).with_context(|| format!("reading {}", args.policy.display()))?;
+        navifleet_policy::checkpoint::decode_policy_blob(&blob, &device)
+    } else {
+        load_policy(&args.policy, &device)
+    }
+    .with_context(|| format!("loading the policy {}", args.policy.display()))?;
     let params = EpisodeParams {
         eval: 0,
         job: 0,
@@ -196,6 +251,11 @@ pub fn run(args: &EvalLocalArgs) -> Result<EvalLocalReport> {
         num_samples: args.num_samples,
         max_steps: args.max_steps,
         jpeg_quality: args.jpeg_quality,
+        oracle: args.oracle.into(),
+        navigator: NavigatorOverrides {
+            radius: args.radius.map(|r| r as usize),
+            goal_stop_distance: args.goal_stop_distance,
+        },
     };
     let mut out = match &args.out {
         Some(p) => Some(std::io::BufWriter::new(
@@ -209,6 +269,7 @@ pub fn run(args: &EvalLocalArgs) -> Result<EvalLocalReport> {
         prior = ?params.prior,
         k = params.k,
         num_samples = params.num_samples,
+        oracle = params.oracle.name(),
         "eval-local of {} in {} world {}",
         args.policy.display(),
         SceneKind::from(args.scene).name(),
