@@ -6,13 +6,12 @@
 
 use std::time::{Duration, Instant};
 
-use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::AdamWConfig;
 use burn::tensor::{Device, Distribution, Tensor};
 use navifleet_policy::config::{Method, PolicyConfig, PriorKind};
 use navifleet_policy::encoder::set_parallel_backbones;
-use navifleet_policy::losses::training_loss;
 use navifleet_policy::processor::TrainBatch;
+use navifleet_policy::train_step::data_parallel_gradients;
 use navifleet_policy::{GenerateOptions, Policy};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -154,13 +153,9 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
     if want("NoMaD DDPM B=1 k=10") {
         push("NoMaD DDPM B=1 k=10".to_string(), generate(1, 1, 10, Method::Ddpm, &mut rng));
     }
-    if !want("train step B=32 (fwd + bwd + AdamW)") {
-        return;
-    }
-
-    // One training step at B=32: forward + backward + AdamW.
+    // One training step at B=32: forward + backward + AdamW, on one thread (the step before
+    // data-parallel shards) and cut into 2 shards on the 2 threads (`train_step`).
     let tdev = Device::flex().autodiff();
-    let Ok(mut tmodel) = cfg.init_model(&tdev) else { return };
     let b = 32;
     let [w, h] = cfg.image_size;
     let batch = TrainBatch {
@@ -171,25 +166,44 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
         action_mask: Tensor::ones([b], &tdev),
         action_category: Tensor::zeros([b], &tdev),
     };
-    let mut opt = AdamWConfig::new().with_weight_decay(0.01).init();
-    let mut trng = StdRng::seed_from_u64(1);
-    let step_budget = Duration::from_secs_f64(if quick { 5.0 } else { 20.0 });
-    push(
-        "train step B=32 (fwd + bwd + AdamW)".to_string(),
-        time(
-            || {
-                if let Ok(terms) = training_loss(&tmodel, None, &cfg, &batch, 0.5, &mut trng) {
-                    let grads = GradientsParams::from_grads(terms.total.backward(), &tmodel);
-                    tmodel = opt.step(1e-4, tmodel.clone(), grads);
-                }
-            },
-            1,
-            3,
-            20,
-            step_budget,
-        ),
-    );
-    drop(tmodel.valid());
+    // The variants are timed interleaved, one step each per round, so that a change of the
+    // machine's speed during the run hits them alike.
+    let variants: Vec<(usize, String)> = [1usize, 2, 3]
+        .into_iter()
+        .map(|shards| {
+            let work = match shards {
+                1 => "train step B=32 (fwd + bwd + AdamW)".to_string(),
+                n => format!("train step B=32 (fwd + bwd + AdamW), {n} shards"),
+            };
+            (shards, work)
+        })
+        .filter(|(_, work)| want(work))
+        .collect();
+    let mut states = Vec::new();
+    for _ in &variants {
+        let Ok(m) = cfg.init_model(&tdev) else { return };
+        states.push((m, AdamWConfig::new().with_weight_decay(0.01).init()));
+    }
+    let rounds = if quick { 4 } else { 15 };
+    let mut samples = vec![Vec::new(); variants.len()];
+    for round in 0..=rounds {
+        for (i, (shards, _)) in variants.iter().enumerate() {
+            let (model, opt) = &mut states[i];
+            let t = Instant::now();
+            if let Ok(step) = data_parallel_gradients(model, None, &cfg, &batch, 0.5, round as u64, *shards) {
+                *model = opt.step(1e-4, model.clone(), step.grads);
+            }
+            // Round 0 is the warm-up.
+            if round > 0 {
+                samples[i].push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
+    for ((_, work), mut v) in variants.into_iter().zip(samples) {
+        v.sort_by(f64::total_cmp);
+        let p90 = v[(v.len() * 9 / 10).min(v.len() - 1)];
+        push(work, (v[v.len() / 2], p90, v.len()));
+    }
 }
 
 fn main() {

@@ -61,6 +61,16 @@ impl DeviceSpec {
         }
     }
 
+    /// How many data-parallel shards a training step is cut into by default
+    /// ([`crate::train_step`]): on flex, one per core (at most 8): its kernels keep about one
+    /// core busy each; on LibTorch and CUDA one, as their kernels parallelise themselves.
+    pub fn default_train_shards(self) -> usize {
+        match self {
+            Self::Flex => std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, 8),
+            Self::Tch | Self::TchCuda(_) | Self::Cuda(_) => 1,
+        }
+    }
+
     /// The autodiff (training) device over the same backend.
     pub fn training_device(self) -> Result<Device> {
         Ok(self.device()?.autodiff())

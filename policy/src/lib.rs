@@ -31,6 +31,7 @@ pub mod config;
 pub mod ddpm;
 pub mod device;
 pub mod diagnostics;
+pub mod dropout;
 pub mod encoder;
 pub mod error;
 pub mod heads;
@@ -40,6 +41,7 @@ pub mod model;
 pub mod navigate;
 pub mod prior;
 pub mod processor;
+pub mod train_step;
 pub mod unet;
 
 pub use actions::ActionStats;

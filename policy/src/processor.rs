@@ -79,6 +79,31 @@ pub struct TrainBatch {
     pub action_category: Tensor<1, Int>,
 }
 
+impl TrainBatch {
+    /// Samples `start .. start + len` of the batch (views, no copy); `len` ≥ 1 and the range
+    /// within the batch (Burn panics on an empty or out-of-range narrow).
+    pub fn shard(&self, start: usize, len: usize) -> Self {
+        Self {
+            obs: self.obs.clone().narrow(0, start, len),
+            goal: self.goal.clone().narrow(0, start, len),
+            actions: self.actions.clone().narrow(0, start, len),
+            distance: self.distance.clone().narrow(0, start, len),
+            action_mask: self.action_mask.clone().narrow(0, start, len),
+            action_category: self.action_category.clone().narrow(0, start, len),
+        }
+    }
+
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.actions.dims()[0]
+    }
+
+    /// Whether the batch holds no sample.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
 impl HostBatch {
     /// Checks the buffer sizes and uploads to `device`.
     pub fn to_device(&self, device: &Device) -> Result<TrainBatch> {

@@ -180,6 +180,10 @@ pub struct LoopConfig {
     pub seed: u64,
     /// Probability that a sample's goal is masked (reference 0.5).
     pub goal_mask_prob: f64,
+    /// Data-parallel shards per step, each forward + backward on its own thread (gradients
+    /// summed); unset: one per core on flex (at most 8), one on LibTorch and CUDA. A step is a
+    /// function of (weights, batch, seed, shards): changing it changes the random draws.
+    pub shards: Option<usize>,
     /// Write a metrics record every N steps.
     pub log_every_steps: u64,
     /// Save the resumable training state every N steps (and at every epoch end).
@@ -197,6 +201,7 @@ impl Default for LoopConfig {
             max_steps: None,
             seed: 0,
             goal_mask_prob: 0.5,
+            shards: None,
             log_every_steps: 10,
             state_every_steps: 200,
             publish_every_epochs: 1,
@@ -489,6 +494,11 @@ impl TrainerConfig {
         }
         if !(0.0..=1.0).contains(&self.train.goal_mask_prob) {
             bail!("train.goal_mask_prob is {}, must be in [0, 1]", self.train.goal_mask_prob);
+        }
+        if let Some(n) = self.train.shards
+            && !(1..=navifleet_policy::train_step::MAX_SHARDS).contains(&n)
+        {
+            bail!("train.shards is {n}, must be within 1..={}", navifleet_policy::train_step::MAX_SHARDS);
         }
         if self.train.epochs == 0 && self.train.max_steps.is_none() {
             bail!("train.epochs is 0 and no train.max_steps: nothing to train");

@@ -12,6 +12,7 @@ use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Distribution, Tensor};
 
 use super::ops::{conv1x1, depthwise, global_mean, group_norm, pointwise_pooled, swish};
+use crate::dropout::dropout;
 
 /// The resolution `efficientnet_pytorch` precomputes its "static same" padding for, whatever the
 /// real input size is. Reproducing this (not true same padding) is what makes imported weights
@@ -252,7 +253,7 @@ impl EfficientNet {
     /// - input: `[N, in_channels, H, W]`
     /// - output: `[N, 1280]`
     pub fn forward(&self, input: Tensor<4>) -> Tensor<2> {
-        self.dropout.forward(global_mean(self.forward_features(input)))
+        dropout(&self.dropout, global_mean(self.forward_features(input)))
     }
 }
 

@@ -543,3 +543,45 @@ fn fusion_cost() {
         31,
     );
 }
+
+/// The small preset's 3×3 stride-2 convs at training sizes (B = 32: 128 frames, 32 goal
+/// pairs), forward + backward (with and without the input gradient), and forward alone for
+/// inference sizes: Burn's conv against [`super::ops::conv_im2col`].
+#[test]
+#[ignore]
+fn small_cnn_conv_variants() {
+    use burn::nn::PaddingConfig2d;
+    use burn::nn::conv::Conv2dConfig;
+    for training in [true, false] {
+        let dev = if training { Device::flex().autodiff() } else { Device::flex() };
+        let sizes: &[usize] = if training { &[128, 32] } else { &[5, 40] };
+        for &n in sizes {
+            for (ci, co, side) in [(3usize, 16usize, 96usize), (6, 16, 96), (16, 32, 48), (32, 64, 24), (64, 128, 12)] {
+                let conv = Conv2dConfig::new([ci, co], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                    .with_bias(false)
+                    .init(&dev);
+                let x = Tensor::<4>::random([n, ci, side, side], Distribution::Normal(0.0, 1.0), &dev);
+                let xg = if training { x.clone().require_grad() } else { x.clone() };
+                let run = |y: Tensor<4>| {
+                    if training {
+                        drop(y.sum().backward());
+                    } else {
+                        sync(&y);
+                    }
+                };
+                compare(
+                    &format!("{} conv N={n} {ci}->{co} @{side}", if training { "train" } else { "infer" }),
+                    &[
+                        ("burn conv", &|| run(conv.forward(x.clone()))),
+                        ("burn conv, input gradient too", &|| run(conv.forward(xg.clone()))),
+                        ("burn conv forward", &|| sync(&conv.forward(x.clone()))),
+                        ("ops::conv_im2col", &|| run(super::ops::conv_im2col(&conv, x.clone()).unwrap())),
+                    ],
+                    5,
+                );
+            }
+        }
+    }
+}

@@ -7,7 +7,8 @@ use burn::nn::{Dropout, DropoutConfig, GroupNorm, GroupNormConfig, PaddingConfig
 use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Tensor};
 
-use super::ops::{group_norm, swish};
+use super::ops::{conv_im2col, group_norm, swish};
+use crate::dropout::dropout;
 
 /// One stage: Conv 3×3 stride 2 (padding 1) → GroupNorm → SiLU.
 #[derive(Module, Debug)]
@@ -68,13 +69,31 @@ impl SmallCnn {
     /// - output: `[N, feature_dim]`
     pub fn forward(&self, input: Tensor<4>) -> Tensor<2> {
         let mut x = input;
-        for stage in &self.stages {
-            x = swish(group_norm(&stage.norm, stage.conv.forward(x)));
+        for (i, stage) in self.stages.iter().enumerate() {
+            let y = match i {
+                0 => first_conv(&stage.conv, x),
+                _ => stage.conv.forward(x),
+            };
+            x = swish(group_norm(&stage.norm, y));
         }
         let pooled = adaptive_avg_pool2d(x, [1, 1]);
         let [n, c, _, _] = pooled.dims();
-        self.dropout.forward(pooled.reshape([n, c]))
+        dropout(&self.dropout, pooled.reshape([n, c]))
     }
+}
+
+/// The first stage's conv, whose input is the images. In training, as an explicit im2col and
+/// one matrix product ([`conv_im2col`]): measured on flex (one thread, 128 frames of 96×96,
+/// forward + weight gradient) 83 ms against Burn's conv's 151 ms. On the later stages, whose
+/// input gradient is needed too, the two cost the same; in inference Burn's conv is 1.1–2×
+/// faster. Both are correct for any input; only the cost differs.
+fn first_conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    if x.device().is_autodiff()
+        && let Some(y) = conv_im2col(conv, x.clone())
+    {
+        return y;
+    }
+    conv.forward(x)
 }
 
 #[cfg(test)]

@@ -11,6 +11,8 @@ use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, Linea
 use burn::tensor::activation::{gelu, softmax};
 use burn::tensor::{Bool, Device, Tensor};
 
+use crate::dropout::dropout;
+
 /// Multi-head self-attention with the packed input projection of `nn.MultiheadAttention`.
 #[derive(Module, Debug)]
 pub struct SelfAttention {
@@ -46,7 +48,7 @@ impl SelfAttention {
             // content cannot leak into the others, not even by rounding.
             scores = scores.mask_fill(mask.clone(), f32::NEG_INFINITY);
         }
-        let weights = self.dropout.forward(softmax(scores, 3));
+        let weights = dropout(&self.dropout, softmax(scores, 3));
         let context = weights.matmul(v).swap_dims(1, 2).reshape([b, s, d]);
         self.out_proj.forward(context)
     }
@@ -107,10 +109,10 @@ impl TransformerLayer {
     /// - output: `[B, S, d]`
     pub fn forward(&self, input: Tensor<3>, key_mask: Option<&Tensor<4, Bool>>) -> Tensor<3> {
         let attn = self.self_attn.forward(self.norm1.forward(input.clone()), key_mask);
-        let x = input + self.dropout1.forward(attn);
+        let x = input + dropout(&self.dropout1, attn);
         let ff = gelu(self.linear1.forward(self.norm2.forward(x.clone())));
-        let ff = self.linear2.forward(self.dropout.forward(ff));
-        x + self.dropout2.forward(ff)
+        let ff = self.linear2.forward(dropout(&self.dropout, ff));
+        x + dropout(&self.dropout2, ff)
     }
 }
 

@@ -29,8 +29,10 @@ use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device};
 use navifleet_policy::checkpoint::{FORMAT_VERSION, PolicySidecar, encode_policy_blob};
-use navifleet_policy::losses::{cvae_loss, training_loss};
+use navifleet_policy::device::DeviceSpec;
+use navifleet_policy::losses::cvae_loss;
 use navifleet_policy::prior::cvae::{Cvae, KlSchedule};
+use navifleet_policy::train_step::data_parallel_gradients;
 use navifleet_policy::{NaviBridge, Policy, PolicyConfig, PriorKind};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -447,30 +449,33 @@ impl Trainer {
         let stage = self.progress.stage;
         let s = self.progress.step;
         let seed = step_seed(self.cfg.train.seed, stage, s);
+        // The CVAE stage's draws; the policy stage's come from its shards' own RNGs
+        // (`data_parallel_gradients`).
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        // Dropout draws from the backend's RNG: reseed it per step so it is a function of the step too.
+        // Dropout outside a policy step's shards draws from the backend's RNG: reseed it per step
+        // so it is a function of the step too.
         self.device.seed(seed ^ 0x5DEE_CE66_D1CE_5EED);
         let lr = self.schedule().lr(s);
         let train_batch = batch.to_host_batch()?.to_device(&self.device)?;
         let (loss, distance, action, states) = match stage {
             Stage::Policy => {
-                let terms = training_loss(
+                let step = data_parallel_gradients(
                     &self.model,
                     self.cvae.as_ref(),
                     &self.policy,
                     &train_batch,
                     self.cfg.train.goal_mask_prob,
-                    &mut rng,
+                    seed,
+                    self.shards(),
                 )?;
-                let total: f32 = terms.total.clone().detach().into_scalar();
+                let total = step.total;
                 check_finite(total, stage, s)?;
-                let grads = GradientsParams::from_grads(terms.total.backward(), &self.model);
-                self.model = self.optim.step(lr, self.model.clone(), grads);
+                self.model = self.optim.step(lr, self.model.clone(), step.grads);
                 if self.cfg.ema.enabled {
                     self.ema.update(&self.model.valid(), &self.cfg.ema);
                 }
                 self.progress.ema_updates = self.ema.updates;
-                (total, terms.distance, terms.action, terms.states)
+                (total, step.distance, step.action, step.states)
             }
             Stage::Cvae => {
                 let (Some(cvae), Some(optim), Some(kl)) =
@@ -511,6 +516,14 @@ impl Trainer {
             step_s: t0.elapsed().as_secs_f64(),
             data_wait: if elapsed > 0.0 { stats.data_wait.as_secs_f64() / elapsed } else { 0.0 },
         })
+    }
+
+    /// Data-parallel shards per policy step: `train.shards`, else the device's default.
+    fn shards(&self) -> usize {
+        self.cfg
+            .train
+            .shards
+            .unwrap_or_else(|| self.cfg.run.device.parse::<DeviceSpec>().map_or(1, DeviceSpec::default_train_shards))
     }
 
     /// The plain (inference) device of this run.
