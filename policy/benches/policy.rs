@@ -166,13 +166,14 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
         action_mask: Tensor::ones([b], &tdev),
         action_category: Tensor::zeros([b], &tdev),
     };
-    // The variants are timed interleaved, one step each per round, so that a change of the
-    // machine's speed during the run hits them alike.
-    let variants: Vec<(usize, String)> = [1usize, 2, 3]
+    // The variants are timed in interleaved blocks of steps, so that a change of the machine's
+    // speed during the run hits them alike (single steps interleaved were measured 20–60 %
+    // slower than blocks: the variants' models evict each other's buffers).
+    let variants: Vec<(usize, String)> = [1usize, 2]
         .into_iter()
         .map(|shards| {
             let work = match shards {
-                1 => "train step B=32 (fwd + bwd + AdamW)".to_string(),
+                1 => "train step B=32 (fwd + bwd + AdamW), 1 shard".to_string(),
                 n => format!("train step B=32 (fwd + bwd + AdamW), {n} shards"),
             };
             (shards, work)
@@ -184,18 +185,21 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
         let Ok(m) = cfg.init_model(&tdev) else { return };
         states.push((m, AdamWConfig::new().with_weight_decay(0.01).init()));
     }
-    let rounds = if quick { 4 } else { 15 };
+    let (rounds, block) = if quick { (1, 4) } else { (3, 6) };
     let mut samples = vec![Vec::new(); variants.len()];
-    for round in 0..=rounds {
+    for round in 0..rounds {
         for (i, (shards, _)) in variants.iter().enumerate() {
             let (model, opt) = &mut states[i];
-            let t = Instant::now();
-            if let Ok(step) = data_parallel_gradients(model, None, &cfg, &batch, 0.5, round as u64, *shards) {
-                *model = opt.step(1e-4, model.clone(), step.grads);
-            }
-            // Round 0 is the warm-up.
-            if round > 0 {
-                samples[i].push(t.elapsed().as_secs_f64() * 1e3);
+            // The block's first step is its warm-up.
+            for step in 0..=block {
+                let t = Instant::now();
+                let seed = (round * 100 + step) as u64;
+                if let Ok(g) = data_parallel_gradients(model, None, &cfg, &batch, 0.5, seed, *shards) {
+                    *model = opt.step(1e-4, model.clone(), g.grads);
+                }
+                if step > 0 {
+                    samples[i].push(t.elapsed().as_secs_f64() * 1e3);
+                }
             }
         }
     }

@@ -57,11 +57,12 @@ pub struct DemoArgs {
     /// Simulated robots (separate processes); the first one is the canary.
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=64))]
     pub robots: u32,
-    /// Policy steps of the base training run.
-    #[arg(long, default_value_t = 900, value_parser = clap::value_parser!(u64).range(1..))]
+    /// Policy steps of the base training run (about 0.2 s each at 16 samples on 2 cores: the
+    /// step runs as one data-parallel shard per core).
+    #[arg(long, default_value_t = 1800, value_parser = clap::value_parser!(u64).range(1..))]
     pub steps: u64,
     /// Policy steps of the fine-tune.
-    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 600, value_parser = clap::value_parser!(u64).range(1..))]
     pub finetune_steps: u64,
     /// Samples per batch.
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..=4096))]
