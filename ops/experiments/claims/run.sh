@@ -53,8 +53,14 @@ mkdir -p "$OUT"
 out="$(cd "$OUT" && pwd)"
 exp="$root/ops/experiments/claims"
 
-# Cargo's per-package variables would make ring's build script rerun (see the demo).
-cargo_build() { env -u CARGO_PKG_NAME -u CARGO_MANIFEST_DIR cargo build "$@" -p navifleet-trainer -p navifleet-worker; }
+# Cargo's per-package variables would make ring's build script rerun (see the demo). The same
+# package set as the test harness (tests/src) builds, so both resolve the same features and share
+# one build of the dependencies instead of compiling Zenoh and Burn twice.
+cargo_build() {
+  env -u CARGO_PKG_NAME -u CARGO_MANIFEST_DIR cargo build "$@" \
+    -p navifleet-worker --bin navifleet-worker -p navifleet-trainer --bin navifleet-trainer \
+    -p navifleet-agent --bin navifleet-agent -p navifleet-ops --bin navifleet-ops
+}
 if [[ $profile == release ]]; then cargo_build --release; else cargo_build; fi
 bin="$root/target/$profile"
 trainer="$bin/navifleet-trainer" worker="$bin/navifleet-worker"
