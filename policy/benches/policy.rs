@@ -167,8 +167,9 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
         action_category: Tensor::zeros([b], &tdev),
     };
     // The variants are timed in interleaved blocks of steps, so that a change of the machine's
-    // speed during the run hits them alike (single steps interleaved were measured 20–60 %
-    // slower than blocks: the variants' models evict each other's buffers).
+    // speed during the run hits them alike. (Single steps interleaved were measured up to 50 %
+    // slower than blocks, 2 shards 497 ms against 386 ms, probably as the variants' models
+    // evict each other's buffers.)
     let variants: Vec<(usize, String)> = [1usize, 2]
         .into_iter()
         .map(|shards| {

@@ -55,7 +55,12 @@ pub fn shard_seed(seed: u64, shard: usize) -> u64 {
     if shard == 0 {
         return seed;
     }
-    let mut z = seed.wrapping_add((shard as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    mix64(seed.wrapping_add((shard as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)))
+}
+
+/// The SplitMix64 finaliser: a cheap, well-mixed bijection of `u64`, for deriving sub-seeds
+/// (the trainer's per-step seeds too).
+pub fn mix64(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)

@@ -114,10 +114,11 @@ pub(crate) fn conv1x1(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 /// a conv whose kernel is the output gradient, a map-sized kernel run by a slow direct loop on
 /// flex, while here it is a matrix product (gemm).
 ///
-/// The columns `[N, C·k·k, H_out·W_out]` (the weight's own order) are gathered from the padded
-/// map with one `select` through a constant index table, whose backward is one scatter-add.
-/// (Gathering them as k·k strided windows instead was measured 10–40 % slower: each window's
-/// backward zero-fills an input-sized map.)
+/// The columns `[N, C·k·k, H_out·W_out]` (the weight's own order) are the padded map's windows
+/// as strided views (`unfold` on both sides, no copy), copied once into that order. Their
+/// backward, needed only when the input itself needs a gradient, is slow (Burn's `unfold`
+/// backward assigns window by window): use this where the input is data. Gathering the columns
+/// with `select` through an index table, or as k·k narrowed windows, was measured slower too.
 ///
 /// Same sums as the conv, in another order. `None` when the conv is grouped, dilated or uses
 /// `Same` padding (the caller falls back to the conv op).

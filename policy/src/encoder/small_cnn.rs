@@ -84,9 +84,11 @@ impl SmallCnn {
 
 /// The first stage's conv, whose input is the images. In training, as an explicit im2col and
 /// one matrix product ([`conv_im2col`]): measured on flex (one thread, 128 frames of 96×96,
-/// forward + weight gradient) 83 ms against Burn's conv's 151 ms. On the later stages, whose
-/// input gradient is needed too, the two cost the same; in inference Burn's conv is 1.1–2×
-/// faster. Both are correct for any input; only the cost differs.
+/// forward + weight gradient, `encoder::perf::small_cnn_conv_variants`) 98 ms against Burn's
+/// conv's 213 ms. The later stages need their input gradient too, which makes it slower than
+/// Burn's conv (used on the first two stages, the 2-shard `small` step took 677 ms against
+/// 366 ms); in inference Burn's conv is 1.1–2× faster. Both are correct for any input; only the
+/// cost differs.
 fn first_conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     if x.device().is_autodiff()
         && let Some(y) = conv_im2col(conv, x.clone())

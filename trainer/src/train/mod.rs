@@ -32,7 +32,7 @@ use navifleet_policy::checkpoint::{FORMAT_VERSION, PolicySidecar, encode_policy_
 use navifleet_policy::device::DeviceSpec;
 use navifleet_policy::losses::cvae_loss;
 use navifleet_policy::prior::cvae::{Cvae, KlSchedule};
-use navifleet_policy::train_step::data_parallel_gradients;
+use navifleet_policy::train_step::{data_parallel_gradients, mix64};
 use navifleet_policy::{NaviBridge, Policy, PolicyConfig, PriorKind};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -147,10 +147,7 @@ fn adamw(o: &OptimConfig) -> ModuleOptimizer {
 /// The seed of every random draw of step `step` of `stage`: SplitMix64 over the run seed, so
 /// neighbouring steps get unrelated streams.
 pub fn step_seed(seed: u64, stage: Stage, step: u64) -> u64 {
-    let mut z = seed ^ ((stage as u64 + 1) << 56) ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    mix64(seed ^ ((stage as u64 + 1) << 56) ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
 /// sha256 of the model configuration, so a resume onto another model is refused.
