@@ -189,13 +189,23 @@ fn zenoh_opens_the_generated_router_and_robot_configs_and_enforces_the_rules() {
     let r1 = RobotId::new("r1").unwrap();
     let got = operator.declare_subscriber(keys.all_status()).wait().unwrap();
     let got_trainer = trainer.declare_subscriber(keys.rollout_admin()).wait().unwrap();
-    std::thread::sleep(Duration::from_millis(500));
-    // Within one window: the operator may not publish (the trainer hears nothing), the trainer may.
-    operator.put(keys.rollout_admin(), "from the operator").wait().unwrap();
-    trainer.put(keys.status(&r1), "from the trainer").wait().unwrap();
-    let sample = got.recv_timeout(Duration::from_secs(5)).unwrap().expect("the operator reads fleet status");
+    // The trainer may publish fleet status and the operator reads it. Subscriber declarations
+    // reach the router asynchronously (slower on a loaded 2-core CI machine), so the trainer
+    // publishes until the first sample arrives, within a bound, instead of after a fixed sleep.
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    let sample = loop {
+        trainer.put(keys.status(&r1), "from the trainer").wait().unwrap();
+        if let Some(sample) = got.recv_timeout(Duration::from_millis(250)).unwrap() {
+            break sample;
+        }
+        assert!(std::time::Instant::now() < deadline, "the operator never read fleet status");
+    };
     assert_eq!(sample.key_expr().as_str(), keys.status(&r1));
+    // The routes are up: the operator may not publish, so the trainer hears nothing. (Were the
+    // trainer's subscription still in flight this could only pass wrongly, never fail wrongly.)
     std::thread::sleep(Duration::from_millis(300));
+    operator.put(keys.rollout_admin(), "from the operator").wait().unwrap();
+    std::thread::sleep(Duration::from_millis(500));
     assert!(got_trainer.try_recv().unwrap().is_none(), "an operator's put was delivered");
 
     // No certificate: the TLS handshake fails, the session does not open.
