@@ -1,7 +1,7 @@
 //! Adaptation obstacles: after the topological map has been recorded, extra obstacles are put on
-//! or near the route — cardboard boxes and crates indoors, vehicles outdoors — so a policy that
-//! merely replays the map collides. Placement is seeded by the task seed and retried until the
-//! goal is still reachable.
+//! or near the route — cardboard boxes and crates indoors, vehicles (or, on routes too short for
+//! one, street furniture) outdoors — so a policy that merely replays the map collides. Placement
+//! is seeded by the task seed and retried until the goal is still reachable.
 
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -25,8 +25,12 @@ pub struct AdaptationConfig {
     pub lateral_offset_m: f64,
     /// Smallest spacing between obstacles along the route, metres (default 4).
     pub min_spacing_m: f64,
-    /// Obstacles keep at least this far from start and goal, metres (default 2.5).
+    /// Obstacles keep at least this far from start and goal, metres (default 2.5)...
     pub keep_clear_m: f64,
+    /// ...or this fraction of the route's length when that is less (default 0.2), so that a
+    /// short route (the claims experiment's are 3–8 m) still has room for an obstacle between
+    /// its ends; with 2.5 m from both ends, no route under about 6.5 m had any.
+    pub keep_clear_route_fraction: f64,
     /// The obstacles must be passable without leaving this distance from the mapped route, in
     /// metres (default 4: a local swerve, not another way round the block).
     pub max_route_deviation_m: f64,
@@ -42,6 +46,7 @@ impl Default for AdaptationConfig {
             lateral_offset_m: 0.5,
             min_spacing_m: 4.0,
             keep_clear_m: 2.5,
+            keep_clear_route_fraction: 0.2,
             max_route_deviation_m: 4.0,
             max_attempts: 30,
         }
@@ -60,6 +65,7 @@ impl AdaptationConfig {
         check_range(&f("lateral_offset_m"), self.lateral_offset_m, 0.0, 5.0)?;
         check_range(&f("min_spacing_m"), self.min_spacing_m, 0.0, 100.0)?;
         check_range(&f("keep_clear_m"), self.keep_clear_m, 0.0, 100.0)?;
+        check_range(&f("keep_clear_route_fraction"), self.keep_clear_route_fraction, 0.0, 0.5)?;
         check_range(&f("max_route_deviation_m"), self.max_route_deviation_m, 0.5, 100.0)?;
         if !(1..=1000).contains(&self.max_attempts) {
             return Err(SimError::config(f("max_attempts"), "must be in 1..=1000"));
@@ -68,9 +74,28 @@ impl AdaptationConfig {
     }
 }
 
-/// One candidate obstacle: a box with its material.
-fn candidate(rng: &mut ChaCha8Rng, kind: SceneKind, center: Point, heading: f64) -> (Obstacle, Material) {
+/// Largest half-diagonal of a parked vehicle ([`candidate`]'s outdoor sizes).
+const VEHICLE_REACH_M: f64 = 2.61;
+
+/// One candidate obstacle: a box with its material. `room_m` is how far its footprint may reach
+/// from `center` before it would crowd the route's start or goal: outdoors a parked vehicle where
+/// there is room for one, street furniture (bins, barriers, planters) on a route too short for it.
+fn candidate(rng: &mut ChaCha8Rng, kind: SceneKind, center: Point, heading: f64, room_m: f64) -> (Obstacle, Material) {
     match kind {
+        SceneKind::Outdoor if room_m < VEHICLE_REACH_M => {
+            let colours = [[40, 110, 60], [90, 90, 96], [230, 120, 30], [200, 40, 40], [30, 70, 160]];
+            let base = colours[index(rng, colours.len())];
+            let mat = Material { base, accent: [235, 235, 235], pattern: Pattern::Bands, scale_m: 0.4 };
+            let ob = Obstacle::Box {
+                center,
+                half_extents: [uniform(rng, 0.3, 0.6), uniform(rng, 0.25, 0.45)],
+                yaw: heading + uniform(rng, -0.6, 0.6),
+                height_m: uniform(rng, 0.8, 1.2),
+                material: 0,
+                added: true,
+            };
+            (ob, mat)
+        }
         SceneKind::Indoor => {
             let colours = [[176, 132, 84], [196, 160, 110], [60, 110, 170], [200, 60, 50], [230, 190, 40]];
             let base = colours[index(rng, colours.len())];
@@ -140,7 +165,10 @@ pub fn add_obstacles(
     let (Some(&start), Some(&goal)) = (route.points.first(), route.points.last()) else {
         return Err(SimError::config("route", "empty route"));
     };
-    let mut reason = String::from("no placement fitted");
+    let keep_clear = cfg.keep_clear_m.min(cfg.keep_clear_route_fraction * len);
+    let mut reason = format!(
+        "no placement fitted on the {len:.1} m route (obstacles keep {keep_clear:.2} m plus their size from start and goal)"
+    );
     for _ in 0..cfg.max_attempts {
         let n = cfg.obstacles[0] + index(&mut rng, (cfg.obstacles[1] - cfg.obstacles[0] + 1) as usize) as u32;
         let mut out = world.clone();
@@ -163,12 +191,15 @@ pub fn add_obstacles(
             let heading = (b[1] - a[1]).atan2(b[0] - a[0]);
             let off = uniform(&mut rng, -cfg.lateral_offset_m, cfg.lateral_offset_m);
             let center = [p[0] - heading.sin() * off, p[1] + heading.cos() * off];
-            let (mut ob, mat) = candidate(&mut rng, world.kind, center, heading);
+            let room = crate::geometry::dist(center, start).min(crate::geometry::dist(center, goal))
+                - robot_radius_m
+                - keep_clear;
+            let (mut ob, mat) = candidate(&mut rng, world.kind, center, heading, room);
             let reach = match &ob {
                 Obstacle::Box { half_extents, .. } => half_extents[0].hypot(half_extents[1]),
                 Obstacle::Cylinder { radius_m, .. } => *radius_m,
             } + robot_radius_m
-                + cfg.keep_clear_m;
+                + keep_clear;
             if crate::geometry::dist(center, start) < reach || crate::geometry::dist(center, goal) < reach {
                 continue;
             }

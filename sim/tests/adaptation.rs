@@ -62,3 +62,29 @@ fn replaying_the_mapped_route_hits_the_adaptation_obstacles() {
     let r = adapted.run(&mut blind, &cfg).unwrap();
     assert!(r.metrics.collisions >= 1, "{:?}", r.metrics);
 }
+
+#[test]
+fn short_routes_get_obstacles_too() {
+    // The claims experiment's routes (3–8 m): a fixed 2.5 m keep-clear from both ends left no
+    // room on routes under about 6.5 m, and half its adaptation episodes errored.
+    let mut cfg = SimConfig::default();
+    cfg.tasks.route_length_m = [3.0, 8.0];
+    let mut failures = Vec::new();
+    for scene in SceneKind::ALL {
+        for world in [111, 112] {
+            let sampler = TaskSampler::new(scene, world, &cfg).unwrap();
+            for task_seed in 100..106 {
+                let spec = sampler.sample(TaskKind::Adaptation, task_seed).unwrap();
+                match Task::prepare(&spec, &cfg) {
+                    Ok(task) => {
+                        assert!(task.world.obstacles.iter().any(|o| o.is_added()));
+                        let r = task.run(&mut task.expert(&cfg).unwrap(), &cfg).unwrap();
+                        assert!(r.metrics.success, "{scene:?} world {world} task {task_seed}: {:?}", r.metrics);
+                    }
+                    Err(e) => failures.push(format!("{scene:?} world {world} task {task_seed}: {e}")),
+                }
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{} of 24 failed:\n{}", failures.len(), failures.join("\n"));
+}
