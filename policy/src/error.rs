@@ -57,6 +57,14 @@ pub enum PolicyError {
         /// What failed.
         reason: String,
     },
+    /// A PyTorch state-dict file is not one this crate imports (container, dtype, contents).
+    #[error("{path}: {reason}")]
+    TorchFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// The safetensors store reported an error.
     #[error("safetensors: {0}")]
     Store(String),

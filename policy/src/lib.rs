@@ -19,6 +19,7 @@
 //! - [`inference`]: `Policy`: encode once, generate N action chunks, predict goal distances.
 //! - [`navigate`]: the deployment loop — topological-map localisation, sub-goals, PD controller.
 //! - [`checkpoint`]: strict safetensors + JSON sidecar I/O, atomic writes.
+//! - [`torch_state`]: official PyTorch state dicts (`.pth`, safetensors) in and out, strictly.
 //!
 //! The crate never picks a device: callers pass a `burn::tensor::Device` (see [`device`]).
 
@@ -41,6 +42,7 @@ pub mod model;
 pub mod navigate;
 pub mod prior;
 pub mod processor;
+pub mod torch_state;
 pub mod train_step;
 pub mod unet;
 
