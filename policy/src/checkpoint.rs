@@ -37,6 +37,10 @@ pub const MODEL_FILE: &str = "model.safetensors";
 pub const CVAE_FILE: &str = "cvae.safetensors";
 /// The JSON sidecar.
 pub const SIDECAR_FILE: &str = "policy.json";
+/// The official tensors an imported PyTorch state dict holds beyond our parameters (its dead
+/// `_fc` and `sa_layer` tensors and the `pos_enc` buffer), kept so `export-torch` gives the
+/// imported file's tensors back exactly; absent for policies trained here.
+pub const CARRIED_FILE: &str = "torch_carried.safetensors";
 
 /// What travels beside the weights so they are never loaded into a model of another shape.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -50,6 +54,10 @@ pub struct PolicySidecar {
     pub prior: PriorKind,
     /// Whether a CVAE file accompanies the model.
     pub has_cvae: bool,
+    /// Where the weights came from when they were not trained by navifleet (an imported PyTorch
+    /// file: its name, sha256 and network), so a rolled-out policy can be traced to its source.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin: Option<String>,
 }
 
 impl PolicySidecar {
@@ -113,14 +121,39 @@ pub fn save_policy(
     model: &NaviBridge,
     cvae: Option<&Cvae>,
 ) -> Result<()> {
+    let sidecar = PolicySidecar {
+        format_version: FORMAT_VERSION,
+        config: config.clone(),
+        prior,
+        has_cvae: cvae.is_some(),
+        origin: None,
+    };
+    save_policy_with(dir, &sidecar, model, cvae, None)
+}
+
+/// [`save_policy`] with a given sidecar and, for an imported policy, its [`CARRIED_FILE`].
+pub fn save_policy_with(
+    dir: &Path,
+    sidecar: &PolicySidecar,
+    model: &NaviBridge,
+    cvae: Option<&Cvae>,
+    carried: Option<&[u8]>,
+) -> Result<()> {
+    if sidecar.has_cvae != cvae.is_some() {
+        return Err(PolicyError::Store(format!(
+            "sidecar says has_cvae = {} but the CVAE does not agree",
+            sidecar.has_cvae
+        )));
+    }
     fs::create_dir_all(dir).map_err(|source| PolicyError::Io { path: dir.to_path_buf(), source })?;
     write_atomic(&dir.join(MODEL_FILE), &module_to_bytes(model)?)?;
     if let Some(c) = cvae {
         write_atomic(&dir.join(CVAE_FILE), &module_to_bytes(c)?)?;
     }
-    let sidecar =
-        PolicySidecar { format_version: FORMAT_VERSION, config: config.clone(), prior, has_cvae: cvae.is_some() };
-    let json = serde_json::to_vec_pretty(&sidecar).map_err(|e| PolicyError::Store(e.to_string()))?;
+    if let Some(c) = carried {
+        write_atomic(&dir.join(CARRIED_FILE), c)?;
+    }
+    let json = serde_json::to_vec_pretty(sidecar).map_err(|e| PolicyError::Store(e.to_string()))?;
     write_atomic(&dir.join(SIDECAR_FILE), &json)
 }
 
@@ -152,6 +185,16 @@ const MAX_SECTION_NAME: usize = 64;
 /// canonical (burn-store's safetensors header order may vary between calls), so a checkpoint is
 /// identified by the hash of the blob as written, never by re-encoding the weights.
 pub fn encode_policy_blob(sidecar: &PolicySidecar, model: &NaviBridge, cvae: Option<&Cvae>) -> Result<Vec<u8>> {
+    encode_policy_blob_with(sidecar, model, cvae, None)
+}
+
+/// [`encode_policy_blob`] with the [`CARRIED_FILE`] section of an imported policy.
+pub fn encode_policy_blob_with(
+    sidecar: &PolicySidecar,
+    model: &NaviBridge,
+    cvae: Option<&Cvae>,
+    carried: Option<&[u8]>,
+) -> Result<Vec<u8>> {
     if sidecar.has_cvae != cvae.is_some() {
         return Err(PolicyError::Store(format!(
             "sidecar says has_cvae = {} but a CVAE was {}given",
@@ -163,6 +206,9 @@ pub fn encode_policy_blob(sidecar: &PolicySidecar, model: &NaviBridge, cvae: Opt
     let mut sections: Vec<(&str, Vec<u8>)> = vec![(SIDECAR_FILE, json), (MODEL_FILE, module_to_bytes(model)?)];
     if let Some(c) = cvae {
         sections.push((CVAE_FILE, module_to_bytes(c)?));
+    }
+    if let Some(c) = carried {
+        sections.push((CARRIED_FILE, c.to_vec()));
     }
     let mut out = Vec::with_capacity(sections.iter().map(|(n, b)| n.len() + b.len() + 10).sum::<usize>() + 16);
     out.extend_from_slice(BLOB_MAGIC);
@@ -236,7 +282,9 @@ pub fn decode_policy_blob(blob: &[u8], device: &Device) -> Result<(PolicySidecar
             (Some(_), Some(_)) => Err(PolicyError::Store(format!("policy blob: section {name} appears twice"))),
         }
     };
-    if let Some((n, _)) = sections.iter().find(|(n, _)| ![SIDECAR_FILE, MODEL_FILE, CVAE_FILE].contains(&n.as_str())) {
+    if let Some((n, _)) =
+        sections.iter().find(|(n, _)| ![SIDECAR_FILE, MODEL_FILE, CVAE_FILE, CARRIED_FILE].contains(&n.as_str()))
+    {
         return Err(PolicyError::Store(format!("policy blob: unknown section {n}")));
     }
     let missing = |name: &str| PolicyError::Store(format!("policy blob: section {name} is missing"));
@@ -252,6 +300,14 @@ pub fn decode_policy_blob(blob: &[u8], device: &Device) -> Result<(PolicySidecar
     };
     let policy = Policy::new(sidecar.config.clone(), model.no_grad(), cvae)?;
     Ok((sidecar, policy))
+}
+
+/// The [`CARRIED_FILE`] section of a policy blob, parsed (`None` for a policy trained here).
+pub fn blob_carried(blob: &[u8]) -> Result<Option<crate::torch_state::Carried>> {
+    let sections = blob_sections(blob)?;
+    let Some((_, bytes)) = sections.iter().find(|(n, _)| n == CARRIED_FILE) else { return Ok(None) };
+    let tensors = crate::torch_state::file::parse_safetensors(Path::new(CARRIED_FILE), bytes)?;
+    Ok(Some(tensors.into_iter().collect()))
 }
 
 #[cfg(test)]
@@ -295,6 +351,7 @@ mod tests {
             config: other,
             prior: PriorKind::Gaussian,
             has_cvae: false,
+            origin: None,
         };
         write_atomic(&dir.join(SIDECAR_FILE), &serde_json::to_vec(&side).unwrap()).unwrap();
         let e = load_policy(&dir, &Device::flex()).unwrap_err().to_string();
@@ -311,6 +368,7 @@ mod tests {
             config: cfg.clone(),
             prior: PriorKind::Gaussian,
             has_cvae: false,
+            origin: None,
         };
         let blob = encode_policy_blob(&side, &model, None).unwrap();
         let (back, policy) = decode_policy_blob(&blob, &Device::flex()).unwrap();
@@ -345,6 +403,7 @@ mod tests {
             config: PolicyConfig::small(),
             prior: PriorKind::Gaussian,
             has_cvae: false,
+            origin: None,
         })
         .unwrap();
         v["format_version"] = serde_json::json!(99);

@@ -9,6 +9,7 @@
 //! | `commands::checkpoints` | the checkpoint store as a table |
 //! | `commands::action_mse` | action MSE vs the expert on held-out episodes for several k (Table 2) |
 //! | `commands::finetune` | fine-tuning a checkpoint on fleet episodes mixed with the base data |
+//! | `commands::import_torch`, `commands::export_torch` | official PyTorch state dicts in and out |
 //! | `commands::serve` | the control-plane daemon: checkpoint store served, rollout controller, admin queryable |
 //! | `commands::rollout` | the operator's rollout commands (start, status, pause, resume, abort, rollback, pin, unpin) |
 //! | `commands::fleet` | the fleet table as the rollout daemon sees it |
@@ -57,6 +58,10 @@ enum Command {
     Checkpoints(commands::checkpoints::CheckpointsArgs),
     /// Action MSE against expert actions on held-out episodes for several k (Table 2).
     ActionMse(commands::action_mse::ActionMseArgs),
+    /// Import an official PyTorch checkpoint (NaviBridger or NoMaD `state_dict()`) as a signed checkpoint.
+    ImportTorch(Box<commands::import_torch::ImportTorchArgs>),
+    /// Export a checkpoint as a safetensors state dict the official code loads strictly.
+    ExportTorch(commands::export_torch::ExportTorchArgs),
     /// Fine-tune a checkpoint on a weighted mix of fleet episodes and the base data.
     Finetune(Box<commands::finetune::FinetuneArgs>),
     /// The deployment's control-plane daemon: serves checkpoints, runs staged rollouts.
@@ -99,6 +104,8 @@ fn one_line(e: &anyhow::Error) -> String {
     line.replace('\n', " ")
 }
 
+use std::io::Write as _;
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // The demo logs into its own folder, which it creates first.
@@ -116,6 +123,8 @@ fn main() -> ExitCode {
         Command::Eval(a) => commands::eval::run(a),
         Command::Checkpoints(a) => commands::checkpoints::run(a),
         Command::ActionMse(a) => commands::action_mse::run(a),
+        Command::ImportTorch(a) => commands::import_torch::run(a),
+        Command::ExportTorch(a) => commands::export_torch::run(a),
         Command::Finetune(a) => commands::finetune::run(a),
         Command::Serve(a) => commands::serve::run(a),
         Command::Rollout(a) => commands::rollout::run(a),
@@ -124,7 +133,8 @@ fn main() -> ExitCode {
     };
     match out {
         Ok(text) => {
-            println!("{text}");
+            // A closed pipe (`| head`) is the reader's choice, not an error worth a panic.
+            let _ = writeln!(std::io::stdout(), "{text}");
             ExitCode::SUCCESS
         }
         Err(e) => {

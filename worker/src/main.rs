@@ -18,6 +18,7 @@
 //! | [`picture`] | the top-view + frame-strip picture and the topological map of one task |
 //! | [`serve`] | shards to the trainer over Zenoh: announcements, leases, credits, sample batches |
 //! | [`eval`] | evaluation episodes: a checkpoint on the topological-map loop in the simulator |
+//! | [`infer`] | the official model's forward calls on named tensors (parity with PyTorch) |
 //! | [`simargs`] | flags shared by the sim commands: `--sim-config`, scene, task, image size |
 //! | [`pool`], [`progress`], [`logging`] | the thread pool, progress bars, tracing setup |
 //!
@@ -27,6 +28,7 @@
 
 mod eval;
 mod import;
+mod infer;
 mod inspect;
 mod logging;
 mod picture;
@@ -71,6 +73,8 @@ enum Command {
     Serve(serve::ServeArgs),
     /// Evaluate a policy folder on simulator episodes (one per seed), locally.
     EvalLocal(eval::EvalLocalArgs),
+    /// Run the official model's forward calls on named inputs (parity with PyTorch).
+    Infer(infer::InferArgs),
 }
 
 /// Runs the chosen command and returns what it prints on stdout.
@@ -83,6 +87,7 @@ fn dispatch(command: &Command) -> anyhow::Result<String> {
         Command::Picture(args) => picture::run(args)?.to_string(),
         Command::Serve(args) => serve::run(args)?.to_string(),
         Command::EvalLocal(args) => eval::run(args)?.to_string(),
+        Command::Infer(args) => infer::run(args)?.to_string(),
     })
 }
 

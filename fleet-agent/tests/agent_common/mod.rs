@@ -41,8 +41,13 @@ pub fn small_policy() -> Policy {
 pub fn small_blob() -> Vec<u8> {
     let cfg = PolicyConfig::small();
     let model = cfg.init_model(&Device::flex()).unwrap();
-    let side =
-        PolicySidecar { format_version: FORMAT_VERSION, config: cfg, prior: PriorKind::Gaussian, has_cvae: false };
+    let side = PolicySidecar {
+        format_version: FORMAT_VERSION,
+        config: cfg,
+        prior: PriorKind::Gaussian,
+        has_cvae: false,
+        origin: None,
+    };
     encode_policy_blob(&side, &model, None).unwrap()
 }
 

@@ -9,10 +9,11 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
 
 use super::file::{StateDict, TorchTensor};
-use super::keys::{OfficialKey, OfficialModel, Role, official_keys};
+use super::keys::{Layout, OfficialKey, OfficialModel, Role, official_keys};
 use crate::encoder::sinusoid_table;
 use crate::error::{PolicyError, Result};
 use crate::model::NaviBridge;
+use crate::prior::cvae::Cvae;
 
 /// The prefix `nn.DataParallel` puts on every key; such a file is accepted with it stripped.
 pub const DATA_PARALLEL_PREFIX: &str = "module.";
@@ -181,8 +182,15 @@ pub fn import(state: StateDict, official: OfficialModel, model: NaviBridge) -> R
             Role::Unused => carried.push((k.key.clone(), t)),
         }
     }
+    let model = load_params(model, tensors)?;
+    Ok(Imported { model, carried, stripped_prefix: (!prefix.is_empty()).then_some(DATA_PARALLEL_PREFIX) })
+}
+
+/// Sets every parameter of `module` from `tensors` (our path → our shape and data), refusing a
+/// parameter without a tensor, a tensor without a parameter and any shape difference.
+fn load_params<M: Module>(module: M, tensors: HashMap<String, (Vec<usize>, Vec<f32>)>) -> Result<M> {
     let mut loader = Loader { stack: PathStack::default(), tensors, errors: Vec::new() };
-    let model = model.map(&mut loader);
+    let module = module.map(&mut loader);
     let mut errors = loader.errors;
     let mut left: Vec<String> = loader.tensors.into_keys().collect();
     left.sort();
@@ -193,7 +201,49 @@ pub fn import(state: StateDict, official: OfficialModel, model: NaviBridge) -> R
             errors.join("; ")
         )));
     }
-    Ok(Imported { model, carried, stripped_prefix: (!prefix.is_empty()).then_some(DATA_PARALLEL_PREFIX) })
+    Ok(module)
+}
+
+/// Loads the official CVAE prior's `net` state dict (`VAEConditionalMLP`: `encoder.model.{0,2,4,6}`
+/// and `decoder.model.{0,2,4,6}`, Linears with activations between) into `cvae`. A file saved as
+/// the official trainer does (`{"net": …, "ema": …}`) is read with its `net.` prefix stripped and
+/// the EMA entries left out.
+pub fn import_cvae(state: StateDict, cvae: Cvae) -> Result<Cvae> {
+    let nested = state.keys().any(|k| k.starts_with("net."));
+    let mut tensors = HashMap::new();
+    let mut unexpected = Vec::new();
+    for (key, t) in state {
+        let name = match (nested, key.strip_prefix("net.")) {
+            (true, Some(n)) => n.to_string(),
+            (true, None) if key.starts_with("ema.") => continue,
+            _ => key.clone(),
+        };
+        let parts: Vec<&str> = name.split('.').collect();
+        match parts.as_slice() {
+            [net @ ("encoder" | "decoder"), "model", i, leaf @ ("weight" | "bias")]
+                if i.parse::<usize>().is_ok_and(|i| i % 2 == 0) =>
+            {
+                let i = i.parse::<usize>().unwrap_or(0) / 2;
+                let layout = if *leaf == "weight" { Layout::Transposed } else { Layout::Same };
+                if layout.rank().is_some_and(|r| r != t.shape.len()) {
+                    return Err(PolicyError::Store(format!("{key}: a rank-{} weight", t.shape.len())));
+                }
+                tensors.insert(
+                    format!("{net}.model.{i}.{leaf}"),
+                    (layout.our_shape(&t.shape), layout.torch_to_ours(&t.data, &t.shape)),
+                );
+            }
+            _ => unexpected.push(key),
+        }
+    }
+    if !unexpected.is_empty() {
+        return Err(PolicyError::TensorMismatch {
+            missing: vec![],
+            unexpected,
+            detail: " (not an official CVAE prior state dict)".into(),
+        });
+    }
+    load_params(cvae, tensors)
 }
 
 /// The official state dict of `model`, in the official key order. `carried` supplies the

@@ -12,6 +12,6 @@ pub mod file;
 pub mod keys;
 pub mod probe;
 
-pub use convert::{Carried, Imported, export, import};
+pub use convert::{Carried, Imported, export, import, import_cvae};
 pub use file::{Container, StateDict, TorchTensor, read_state_dict, to_safetensors};
 pub use keys::{Layout, OfficialKey, OfficialModel, Role, official_keys};

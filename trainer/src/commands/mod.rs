@@ -3,8 +3,10 @@
 pub mod action_mse;
 pub mod checkpoints;
 pub mod eval;
+pub mod export_torch;
 pub mod finetune;
 pub mod fleet;
+pub mod import_torch;
 pub mod keygen;
 pub mod rollout;
 pub mod serve;

@@ -298,6 +298,7 @@ impl Trainer {
             config: self.policy.clone(),
             prior: self.policy.prior.kind,
             has_cvae: self.cvae.is_some(),
+            origin: None,
         };
         let model = if self.cfg.ema.enabled { self.ema.model.clone() } else { self.model.valid() };
         let cvae = self.cvae.as_ref().map(|c| c.valid());
