@@ -6,11 +6,19 @@ cd "$(dirname "$0")/.."
 
 # Python is only the independent reader/writer that proves our files interoperate.
 python3 -m pip install --quiet --disable-pip-version-check \
-  "mcap==1.6.0" "mcap-ros2-support==0.6.0" "numpy==2.4.6" 2>&1 | tail -n 3 || {
-  echo "pip install failed: the MCAP/ROS 2 interop tests need mcap, mcap-ros2-support and numpy" >&2
+  "mcap==1.6.0" "mcap-ros2-support==0.6.0" "numpy==2.4.6" "safetensors==0.8.0" 2>&1 | tail -n 3 || {
+  echo "pip install failed: the MCAP/ROS 2 and safetensors interop tests need mcap, mcap-ros2-support, numpy and safetensors" >&2
   exit 1
 }
 export NAVIFLEET_REQUIRE_PY=1
+# The PyTorch parity fixture (made with the official code, 150 MB, kept beside the checkout in
+# ../shared/reference/parity rather than in git): the parity tests use it where it is present
+# and say SKIPPED where not.
+if [[ -z "${NAVIFLEET_TORCH_FIXTURE:-}" && -f ../shared/reference/parity/model.pth ]]; then
+  NAVIFLEET_TORCH_FIXTURE="$(cd ../shared/reference/parity && pwd)"
+  export NAVIFLEET_TORCH_FIXTURE
+fi
+echo "PyTorch parity fixture: ${NAVIFLEET_TORCH_FIXTURE:-absent (parity tests will say SKIPPED)}"
 
 # zenohd, the Zenoh router, at our zenoh version: the secure-network test runs the real one with
 # the TLS + access-control config `navifleet-ops` generates (built once, ~5 min; then reused).

@@ -88,3 +88,141 @@ fn official_to_ours_to_official_is_the_identity() {
     let (_, st) = read_state_dict(&dir.join("model.safetensors")).unwrap();
     assert_eq!(st, original);
 }
+
+// ---- Refusals: every bad file is a clear error, and nothing reaches a model. ----
+
+use navifleet_policy::PolicyError;
+use navifleet_policy::torch_state::{TorchTensor, to_safetensors};
+
+fn hex(s: &str) -> Vec<u8> {
+    (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()
+}
+
+/// An official-layout state dict of a freshly initialised reference model (our export), so the
+/// refusal tests run without the fixture.
+fn official_tensors(device: &Device) -> Vec<(String, TorchTensor)> {
+    let model = PolicyConfig::reference().init_model(device).unwrap();
+    export(&model, OfficialModel::NaviBridge, None).unwrap()
+}
+
+fn import_bytes(dir: &std::path::Path, name: &str, bytes: &[u8], device: &Device) -> Result<(), PolicyError> {
+    let path = dir.join(name);
+    std::fs::write(&path, bytes).unwrap();
+    let (_, state) = read_state_dict(&path)?;
+    import(state, OfficialModel::NaviBridge, PolicyConfig::reference().init_model(device).unwrap()).map(|_| ())
+}
+
+#[test]
+fn exported_reference_weights_import_back_and_bad_variants_are_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let good = official_tensors(&device);
+    assert_eq!(good.len(), 651);
+    import_bytes(dir.path(), "good.safetensors", &to_safetensors(&good).unwrap(), &device).unwrap();
+
+    // nn.DataParallel's prefix is accepted.
+    let prefixed: Vec<_> = good.iter().map(|(k, t)| (format!("module.{k}"), t.clone())).collect();
+    import_bytes(dir.path(), "dp.safetensors", &to_safetensors(&prefixed).unwrap(), &device).unwrap();
+
+    // A renamed key: the official name is missing and the new one unexpected, both by name.
+    let mut renamed = good.clone();
+    renamed[3].0 = "vision_encoder.obs_encoder._bn0.gamma".into();
+    let e = import_bytes(dir.path(), "renamed.safetensors", &to_safetensors(&renamed).unwrap(), &device).unwrap_err();
+    let text = e.to_string();
+    assert!(matches!(e, PolicyError::TensorMismatch { .. }), "{text}");
+    assert!(text.contains(&good[3].0) && text.contains("_bn0.gamma"), "{text}");
+
+    // A wrong shape names the key and both shapes.
+    let mut reshaped = good.clone();
+    let (key, t) = &mut reshaped[0];
+    t.shape = vec![t.shape[1], t.shape[0], t.shape[2], t.shape[3]];
+    let key = key.clone();
+    let text = import_bytes(dir.path(), "shape.safetensors", &to_safetensors(&reshaped).unwrap(), &device)
+        .unwrap_err()
+        .to_string();
+    assert!(text.contains(&format!("{key}: file [3, 32, 3, 3] vs official [32, 3, 3, 3]")), "{text}");
+
+    // A missing tensor.
+    let text = import_bytes(dir.path(), "missing.safetensors", &to_safetensors(&good[1..]).unwrap(), &device)
+        .unwrap_err()
+        .to_string();
+    assert!(text.contains(&good[0].0), "{text}");
+
+    // A float16 tensor.
+    let half: Vec<u8> = vec![0; 2 * 4];
+    let views =
+        vec![("x".to_string(), safetensors::tensor::TensorView::new(safetensors::Dtype::F16, vec![4], &half).unwrap())];
+    let text = import_bytes(dir.path(), "half.safetensors", &safetensors::serialize(views, None).unwrap(), &device)
+        .unwrap_err()
+        .to_string();
+    assert!(text.contains("F16") && text.contains("float32"), "{text}");
+
+    // A truncated file.
+    let bytes = to_safetensors(&good).unwrap();
+    let text = import_bytes(dir.path(), "cut.safetensors", &bytes[..bytes.len() / 2], &device).unwrap_err().to_string();
+    assert!(text.contains("not a safetensors file"), "{text}");
+    // Not a state dict container at all.
+    let text = import_bytes(dir.path(), "text.pth", b"hello, world", &device).unwrap_err().to_string();
+    assert!(text.contains("neither a torch.save file"), "{text}");
+}
+
+#[test]
+fn pickles_that_are_not_state_dicts_are_refused_and_nothing_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let marker = std::path::Path::new("/tmp/pwned");
+    let _ = std::fs::remove_file(marker);
+    // pickle.dumps(obj, protocol=2) of: a list; an object whose __reduce__ calls
+    // os.system("echo pwned > /tmp/pwned"); a dict of plain numbers.
+    let cases = [
+        ("list.pth", "80025d7100284b014b024b03652e", "found list"),
+        (
+            "system.pth",
+            "800263706f7369780a73797374656d0a710058170000006563686f2070776e6564203e202f746d702f70776e656471018571025271032e",
+            "posix.system",
+        ),
+        (
+            "config.pth",
+            "80027d710028580500000065706f636871014b0358020000006c727102473fb999999999999a752e",
+            "without tensors",
+        ),
+    ];
+    for (name, bytes, says) in cases {
+        let e = import_bytes(dir.path(), name, &hex(bytes), &device).unwrap_err();
+        let text = e.to_string();
+        assert!(matches!(e, PolicyError::TorchFile { .. }), "{name}: {text}");
+        assert!(text.contains("not a state dict") && text.contains(says), "{name}: {text}");
+    }
+    assert!(!marker.exists(), "reading a pickle ran its code");
+}
+
+#[test]
+fn a_cut_off_official_pth_is_refused() {
+    let Some(dir) = fixture() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let bytes = std::fs::read(dir.join("model.pth")).unwrap();
+    for cut in [bytes.len() / 3, bytes.len() - 100] {
+        let e = import_bytes(tmp.path(), "cut.pth", &bytes[..cut], &Device::flex()).unwrap_err();
+        assert!(matches!(e, PolicyError::TorchFile { .. }), "{e}");
+    }
+}
+
+#[test]
+fn nomad_state_dicts_have_no_states_head() {
+    let device = Device::flex();
+    let nomad: StateDict =
+        official_tensors(&device).into_iter().filter(|(k, _)| !k.starts_with("states_pred_net.")).collect();
+    assert_eq!(nomad.len(), 645);
+    let mut cfg = PolicyConfig::reference();
+    cfg.method = navifleet_policy::Method::Ddpm;
+    let imported = import(nomad.clone(), OfficialModel::Nomad, cfg.init_model(&device).unwrap()).unwrap();
+    let back = export(&imported.model, OfficialModel::Nomad, Some(&imported.carried)).unwrap();
+    assert_eq!(back.len(), 645);
+    assert!(back.iter().all(|(k, t)| nomad[k] == *t), "NoMaD round trip");
+    // A NaviBridge file is not a NoMaD one (and the other way round), by name.
+    let full: StateDict = official_tensors(&device).into_iter().collect();
+    let e = import(full, OfficialModel::Nomad, cfg.init_model(&device).unwrap()).unwrap_err().to_string();
+    assert!(e.contains("states_pred_net.network.0.weight"), "{e}");
+    let e = import(nomad, OfficialModel::NaviBridge, cfg.init_model(&device).unwrap()).unwrap_err().to_string();
+    assert!(e.contains("missing") && e.contains("states_pred_net.network.4.bias"), "{e}");
+}

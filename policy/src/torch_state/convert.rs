@@ -60,6 +60,8 @@ impl PathStack {
 struct Loader {
     stack: PathStack,
     tensors: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    /// Path prefixes of parameters the file does not have and that keep their initial values.
+    keep_initial: &'static [&'static str],
     errors: Vec<String>,
 }
 
@@ -73,6 +75,9 @@ impl ModuleMapper for Loader {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let path = self.stack.path();
         let Some((shape, data)) = self.tensors.remove(&path) else {
+            if self.keep_initial.iter().any(|p| path.starts_with(p)) {
+                return param;
+            }
             self.errors
                 .push(format!("our parameter {path} has no official tensor (is this the reference architecture?)"));
             return param;
@@ -182,14 +187,23 @@ pub fn import(state: StateDict, official: OfficialModel, model: NaviBridge) -> R
             Role::Unused => carried.push((k.key.clone(), t)),
         }
     }
-    let model = load_params(model, tensors)?;
+    // NoMaD has no states head: ours keeps its initial values (only the rule prior reads it).
+    let keep: &'static [&'static str] = match official {
+        OfficialModel::NaviBridge => &[],
+        OfficialModel::Nomad => &["states_pred_net."],
+    };
+    let model = load_params(model, tensors, keep)?;
     Ok(Imported { model, carried, stripped_prefix: (!prefix.is_empty()).then_some(DATA_PARALLEL_PREFIX) })
 }
 
 /// Sets every parameter of `module` from `tensors` (our path → our shape and data), refusing a
 /// parameter without a tensor, a tensor without a parameter and any shape difference.
-fn load_params<M: Module>(module: M, tensors: HashMap<String, (Vec<usize>, Vec<f32>)>) -> Result<M> {
-    let mut loader = Loader { stack: PathStack::default(), tensors, errors: Vec::new() };
+fn load_params<M: Module>(
+    module: M,
+    tensors: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    keep_initial: &'static [&'static str],
+) -> Result<M> {
+    let mut loader = Loader { stack: PathStack::default(), tensors, keep_initial, errors: Vec::new() };
     let module = module.map(&mut loader);
     let mut errors = loader.errors;
     let mut left: Vec<String> = loader.tensors.into_keys().collect();
@@ -243,7 +257,7 @@ pub fn import_cvae(state: StateDict, cvae: Cvae) -> Result<Cvae> {
             detail: " (not an official CVAE prior state dict)".into(),
         });
     }
-    load_params(cvae, tensors)
+    load_params(cvae, tensors, &[])
 }
 
 /// The official state dict of `model`, in the official key order. `carried` supplies the

@@ -43,12 +43,18 @@ fn bad(path: &Path, reason: impl Into<String>) -> PolicyError {
     PolicyError::TorchFile { path: path.to_path_buf(), reason: reason.into() }
 }
 
-/// Which container `bytes` (the file's first bytes) start.
-fn sniff(head: &[u8]) -> Option<Container> {
+/// Which container a file of `len` bytes starting with `head` is.
+fn sniff(head: &[u8], len: u64) -> Option<Container> {
+    // safetensors: a little-endian u64 header length that fits the file, then the JSON header.
+    // Checked first: that length's low byte may well be 0x80, a pickle's first byte.
+    if let Some(n) = head.get(..8).map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0xff; 8])))
+        && head.get(8) == Some(&b'{')
+        && n <= len.saturating_sub(8)
+    {
+        return Some(Container::Safetensors);
+    }
     match head {
-        [b'P', b'K', ..] | [0x80, ..] => Some(Container::Pickle),
-        // safetensors: u64 header length, then the JSON header.
-        [_, _, _, _, _, _, _, _, b'{', ..] => Some(Container::Safetensors),
+        [b'P', b'K', 3, 4, ..] | [0x80, 2..=5, ..] => Some(Container::Pickle),
         _ => None,
     }
 }
@@ -74,7 +80,7 @@ pub fn read_state_dict(path: &Path) -> Result<(Container, StateDict)> {
         }
         n
     };
-    match sniff(&head[..n]) {
+    match sniff(&head[..n], len) {
         Some(Container::Pickle) => Ok((Container::Pickle, read_pickle(path)?)),
         Some(Container::Safetensors) => {
             let bytes = std::fs::read(path).map_err(io)?;
@@ -107,7 +113,11 @@ fn le_f32(bytes: &[u8]) -> Vec<f32> {
 }
 
 fn read_pickle(path: &Path) -> Result<StateDict> {
-    let reader = PytorchReader::new(path).map_err(|e| bad(path, format!("not a readable torch.save file: {e}")))?;
+    let reader = PytorchReader::new(path).map_err(|e| match e {
+        // The container was read but its root object is something else (a list, an object).
+        pytorch_reader::PytorchError::InvalidFormat(what) => bad(path, format!("not a state dict: {what}")),
+        e => bad(path, format!("not a readable torch.save file: {e}")),
+    })?;
     if reader.is_empty() {
         // Say what the file holds instead, so a pickle of something else reads as such.
         let what = match PytorchReader::read_pickle_data(path, None) {

@@ -27,6 +27,15 @@ pub enum ModelArg {
     Nomad,
 }
 
+/// The generative method the imported policy runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    /// The diffusion bridge (NaviBridger).
+    Bridge,
+    /// The DDPM baseline (NoMaD).
+    Ddpm,
+}
+
 /// A prior for the bridge.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum PriorArg {
@@ -48,7 +57,14 @@ pub struct ImportTorchArgs {
     /// The official network that wrote it.
     #[arg(long, value_enum, default_value = "navibridge")]
     pub model: ModelArg,
-    /// The prior the policy starts its bridge from (NaviBridge only).
+    /// The method the policy runs (default: the network's own — bridge for NaviBridge, DDPM for
+    /// NoMaD). `--model nomad --method bridge` starts a bridge from NoMaD's weights: the vision
+    /// encoder and distance head carry over as they are; the UNet only as an initialisation (it
+    /// was trained to predict ε at integer DDPM steps, not the bridge's denoiser), so fine-tune
+    /// it (`finetune --from`); the states head starts from its initial values.
+    #[arg(long, value_enum)]
+    pub method: Option<MethodArg>,
+    /// The prior the policy starts its bridge from (bridge policies only).
     #[arg(long, value_enum, default_value = "gaussian")]
     pub prior: PriorArg,
     /// The official CVAE prior checkpoint (`{"net": state_dict, "ema": …}` or its bare
@@ -96,9 +112,14 @@ fn sha256_file(path: &Path) -> Result<String> {
 /// Imports the state dict; nothing is written unless every check passed.
 pub fn run(args: &ImportTorchArgs) -> Result<String> {
     let t0 = Instant::now();
-    let (official, method) = match args.model {
+    let (official, native) = match args.model {
         ModelArg::Navibridge => (OfficialModel::NaviBridge, Method::Bridge),
         ModelArg::Nomad => (OfficialModel::Nomad, Method::Ddpm),
+    };
+    let method = match args.method {
+        None => native,
+        Some(MethodArg::Bridge) => Method::Bridge,
+        Some(MethodArg::Ddpm) => Method::Ddpm,
     };
     let prior = match args.prior {
         PriorArg::Gaussian => PriorKind::Gaussian,
