@@ -17,11 +17,18 @@ fn fixture() -> Option<PathBuf> {
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/reference/parity"));
     if dir.join("model.pth").is_file() {
-        Some(dir)
-    } else {
-        eprintln!("SKIPPED: no parity fixture at {} (set NAVIFLEET_TORCH_FIXTURE)", dir.display());
-        None
+        return Some(dir);
     }
+    let required = std::env::var("NAVIFLEET_REQUIRE_TORCH_FIXTURE").is_ok_and(|v| v == "1");
+    assert!(!required, "NAVIFLEET_REQUIRE_TORCH_FIXTURE=1 but there is no parity fixture at {}", dir.display());
+    // Written to the stderr handle, not with eprintln!, so the test harness does not swallow it.
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr(),
+        "\n!!!!!!!! SKIPPED: no PyTorch parity fixture at {} (set NAVIFLEET_TORCH_FIXTURE to its folder) !!!!!!!!\n",
+        dir.display()
+    );
+    None
 }
 
 fn named(path: PathBuf) -> Named {
@@ -225,4 +232,39 @@ fn nomad_state_dicts_have_no_states_head() {
     assert!(e.contains("states_pred_net.network.0.weight"), "{e}");
     let e = import(nomad, OfficialModel::NaviBridge, cfg.init_model(&device).unwrap()).unwrap_err().to_string();
     assert!(e.contains("missing") && e.contains("states_pred_net.network.4.bias"), "{e}");
+}
+
+#[test]
+fn a_float16_pth_is_refused() {
+    let Some(dir) = fixture() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let half = tmp.path().join("half.pth");
+    // The official file with its storages declared HalfStorage: what torch.save writes for
+    // `model.half().state_dict()`, up to the bytes (which are never reached).
+    let script = r#"
+import sys, zipfile
+src, dst = sys.argv[1], sys.argv[2]
+with zipfile.ZipFile(src) as z, zipfile.ZipFile(dst, "w", zipfile.ZIP_STORED) as out:
+    for info in z.infolist():
+        d = z.read(info.filename)
+        if info.filename.endswith("data.pkl"):
+            d = d.replace(b"ctorch\nFloatStorage\n", b"ctorch\nHalfStorage\n")
+        out.writestr(info.filename, d)
+"#;
+    let status = std::process::Command::new("python3")
+        .args(["-c", script])
+        .arg(dir.join("model.pth"))
+        .arg(&half)
+        .status()
+        .expect("python3 runs");
+    assert!(status.success());
+    let e = read_state_dict(&half).unwrap_err().to_string();
+    assert!(e.contains("float16") && e.contains("only float32"), "{e}");
+}
+
+#[test]
+fn a_small_preset_model_has_no_official_layout() {
+    let model = PolicyConfig::small().init_model(&Device::flex()).unwrap();
+    let e = export(&model, OfficialModel::NaviBridge, None).unwrap_err().to_string();
+    assert!(e.contains("not the reference architecture") || e.contains("has no parameter"), "{e}");
 }
