@@ -132,6 +132,33 @@ fn an_official_state_dict_is_imported_run_exported_and_bad_ones_leave_nothing() 
     );
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--cvae"));
 
+    // Fine-tuning starts from the imported weights like from any checkpoint (two steps of the
+    // reference network on simulator episodes; its checkpoint names the import as parent).
+    let dirs = navifleet_tests::episode_groups(2, 2);
+    std::fs::create_dir_all(dir.join("fleet/r1")).unwrap();
+    for e in std::fs::read_dir(&dirs[1]).unwrap().flatten().filter(|e| e.path().extension().is_some_and(|x| x == "mcap")) {
+        std::fs::copy(e.path(), dir.join("fleet/r1").join(e.file_name())).unwrap();
+    }
+    let config = format!(
+        "[run]\nname = \"base\"\nout_dir = \"{out}\"\n[model]\npreset = \"reference\"\n[train]\nmax_steps = 2\nseed = 3\n\
+         log_every_steps = 1\nstate_every_steps = 2\npublish_every_steps = 2\npublish_every_epochs = 0\n[loader]\nbatch_size = 2\n\
+         [data]\nsource = \"local\"\nlocal = [{base:?}]\n[checkpoint]\nkey = {key:?}\n",
+        out = dir.join("runs").display(),
+        base = dirs[0].display().to_string(),
+        key = dir.join("trainer.key").display().to_string(),
+    );
+    std::fs::write(dir.join("trainer.toml"), config).unwrap();
+    let endpoint = navifleet_tests::free_endpoint();
+    let text = ok(run(
+        "navifleet-trainer",
+        &["finetune", "--config", "trainer.toml", "--name", "ft", "--fleet-dir", "fleet", "--from", &ids[0][..12]]
+            .into_iter()
+            .chain(["--from-store", "store", "--mix", "fleet=0.3,base=0.7", "--listen", &endpoint, "--no-connect"])
+            .collect::<Vec<_>>(),
+        dir,
+    ));
+    assert!(text.contains(&format!("fine-tune of {}", ids[0])) && text.contains("last checkpoint: "), "{text}");
+
     // NoMaD: 645 tensors, the DDPM method; as a bridge initialisation on request.
     let nomad: Vec<_> = official.iter().filter(|(k, _)| !k.starts_with("states_pred_net.")).cloned().collect();
     std::fs::write(dir.join("nomad.safetensors"), to_safetensors(&nomad).unwrap()).unwrap();
