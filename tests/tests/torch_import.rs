@@ -136,7 +136,9 @@ fn an_official_state_dict_is_imported_run_exported_and_bad_ones_leave_nothing() 
     // reference network on simulator episodes; its checkpoint names the import as parent).
     let dirs = navifleet_tests::episode_groups(2, 2);
     std::fs::create_dir_all(dir.join("fleet/r1")).unwrap();
-    for e in std::fs::read_dir(&dirs[1]).unwrap().flatten().filter(|e| e.path().extension().is_some_and(|x| x == "mcap")) {
+    for e in
+        std::fs::read_dir(&dirs[1]).unwrap().flatten().filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
+    {
         std::fs::copy(e.path(), dir.join("fleet/r1").join(e.file_name())).unwrap();
     }
     let config = format!(
@@ -190,4 +192,47 @@ fn an_official_state_dict_is_imported_run_exported_and_bad_ones_leave_nothing() 
         dir,
     ));
     assert!(text.contains("645 tensors"), "{text}");
+}
+
+/// The parity fixture (`../shared/reference/parity`, or `$NAVIFLEET_TORCH_FIXTURE`), if present.
+fn fixture() -> Option<std::path::PathBuf> {
+    let dir = std::env::var_os("NAVIFLEET_TORCH_FIXTURE")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/reference/parity"));
+    if dir.join("model.pth").is_file() {
+        return Some(dir);
+    }
+    assert!(
+        std::env::var("NAVIFLEET_REQUIRE_TORCH_FIXTURE").map_or(true, |v| v != "1"),
+        "NAVIFLEET_REQUIRE_TORCH_FIXTURE=1 but there is no parity fixture at {}",
+        dir.display()
+    );
+    use std::io::Write;
+    let _ =
+        writeln!(std::io::stderr(), "\n!!!!!!!! SKIPPED: no PyTorch parity fixture at {} !!!!!!!!\n", dir.display());
+    None
+}
+
+#[test]
+fn the_official_pth_through_import_torch_and_infer_gives_the_official_outputs() {
+    let Some(fixture) = fixture() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let pth = fixture.join("model.pth").display().to_string();
+    ok(run("navifleet-trainer", &["import-torch", "--state-dict", &pth, "--out", "official"], dir));
+    let inputs = fixture.join("inputs.safetensors").display().to_string();
+    ok(run(
+        "navifleet-worker",
+        &["infer", "--checkpoint", "official", "--inputs", &inputs, "--out", "ours.safetensors"],
+        dir,
+    ));
+    let read = |p: &Path| navifleet_policy::torch_state::probe::parse_inputs(p, &std::fs::read(p).unwrap()).unwrap();
+    let (ours, theirs) = (read(&dir.join("ours.safetensors")), read(&fixture.join("outputs.safetensors")));
+    for name in ["c", "dist", "unet_out", "c_goalmasked", "states0", "states1"] {
+        let (a, b) = (&ours[name], &theirs[&format!("{name}_nofastpath")]);
+        assert_eq!(a.shape, b.shape, "{name}");
+        for (x, y) in a.data.iter().zip(&b.data) {
+            assert!((x - y).abs() <= 1e-5 * y.abs() + 1e-5, "{name}: {x} vs {y}");
+        }
+    }
 }
