@@ -302,6 +302,55 @@ pub fn decode_policy_blob(blob: &[u8], device: &Device) -> Result<(PolicySidecar
     Ok((sidecar, policy))
 }
 
+/// Largest sidecar [`read_blob_sidecar`] reads (a sidecar is a few KB of JSON).
+const MAX_SIDECAR_BYTES: u64 = 1 << 20;
+
+/// The sidecar of the policy blob in `file`, reading only the header and that section (a
+/// listing of a store should not read every blob's weights).
+pub fn read_blob_sidecar(file: &Path) -> Result<PolicySidecar> {
+    use std::io::{Read, Seek, SeekFrom};
+    let io = |source| PolicyError::Io { path: file.to_path_buf(), source };
+    let bad = |reason: String| PolicyError::Store(format!("policy blob {}: {reason}", file.display()));
+    let mut f = fs::File::open(file).map_err(io)?;
+    let mut fixed = [0u8; 16];
+    f.read_exact(&mut fixed).map_err(io)?;
+    if &fixed[..8] != BLOB_MAGIC {
+        return Err(bad("not a navifleet policy blob (bad magic)".into()));
+    }
+    let count = u32::from_le_bytes([fixed[12], fixed[13], fixed[14], fixed[15]]);
+    if count > MAX_BLOB_SECTIONS {
+        return Err(bad(format!("declares {count} sections, at most {MAX_BLOB_SECTIONS} allowed")));
+    }
+    let mut offset = 0u64;
+    let mut found = None;
+    for _ in 0..count {
+        let mut l = [0u8; 2];
+        f.read_exact(&mut l).map_err(io)?;
+        let name_len = usize::from(u16::from_le_bytes(l));
+        if name_len > MAX_SECTION_NAME {
+            return Err(bad(format!("section name of {name_len} bytes")));
+        }
+        let mut name = vec![0u8; name_len];
+        f.read_exact(&mut name).map_err(io)?;
+        let mut len = [0u8; 8];
+        f.read_exact(&mut len).map_err(io)?;
+        let len = u64::from_le_bytes(len);
+        if found.is_none() && name == SIDECAR_FILE.as_bytes() {
+            found = Some((offset, len));
+        }
+        offset = offset.checked_add(len).ok_or_else(|| bad("section lengths overflow".into()))?;
+    }
+    let (at, len) = found.ok_or_else(|| bad(format!("section {SIDECAR_FILE} is missing")))?;
+    if len > MAX_SIDECAR_BYTES {
+        return Err(bad(format!("a sidecar of {len} bytes")));
+    }
+    let body = f.stream_position().map_err(io)? + at;
+    f.seek(SeekFrom::Start(body)).map_err(io)?;
+    let mut json = vec![0u8; len as usize];
+    f.read_exact(&mut json).map_err(io)?;
+    PolicySidecar::from_json(&json, Path::new(SIDECAR_FILE))
+}
+
 /// The [`CARRIED_FILE`] section of a policy blob, parsed (`None` for a policy trained here).
 pub fn blob_carried(blob: &[u8]) -> Result<Option<crate::torch_state::Carried>> {
     let sections = blob_sections(blob)?;
@@ -409,5 +458,37 @@ mod tests {
         v["format_version"] = serde_json::json!(99);
         let e = PolicySidecar::from_json(&serde_json::to_vec(&v).unwrap(), p).unwrap_err().to_string();
         assert!(e.contains("format version 99"), "{e}");
+    }
+
+    #[test]
+    fn the_sidecar_is_read_alone_and_a_carried_section_travels() {
+        let cfg = PolicyConfig::small();
+        let model = cfg.init_model(&Device::flex()).unwrap();
+        let side = PolicySidecar {
+            format_version: FORMAT_VERSION,
+            config: cfg,
+            prior: PriorKind::Gaussian,
+            has_cvae: false,
+            origin: Some("imported from x.pth".into()),
+        };
+        let carried = crate::torch_state::to_safetensors(&[(
+            "vision_encoder.sa_layer.norm1.weight".to_string(),
+            crate::torch_state::TorchTensor { shape: vec![2], data: vec![1.0, -0.5] },
+        )])
+        .unwrap();
+        let blob = encode_policy_blob_with(&side, &model, None, Some(&carried)).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("blob");
+        fs::write(&file, &blob).unwrap();
+        assert_eq!(read_blob_sidecar(&file).unwrap(), side);
+        let (back, _) = decode_policy_blob(&blob, &Device::flex()).unwrap();
+        assert_eq!(back.origin.as_deref(), Some("imported from x.pth"));
+        let c = blob_carried(&blob).unwrap().unwrap();
+        assert_eq!(c[0].1.data, vec![1.0, -0.5]);
+        assert!(blob_carried(&encode_policy_blob(&side, &model, None).unwrap()).unwrap().is_none());
+        for cut in [4, 20, 40] {
+            fs::write(&file, &blob[..cut]).unwrap();
+            assert!(read_blob_sidecar(&file).is_err(), "cut at {cut}");
+        }
     }
 }

@@ -4,6 +4,7 @@ use std::fmt::Write;
 use std::path::PathBuf;
 
 use anyhow::Result;
+use navifleet_policy::checkpoint::read_blob_sidecar;
 use navifleet_protocol::transfer::CheckpointStore;
 
 /// Flags of `checkpoints`.
@@ -18,7 +19,7 @@ pub struct CheckpointsArgs {
 pub fn run(args: &CheckpointsArgs) -> Result<String> {
     let store = CheckpointStore::open(&args.store)?;
     let mut out = String::from(
-        "| id | step | epoch | MiB | parent | success | collisions/trial |\n|---|---:|---:|---:|---|---:|---:|\n",
+        "| id | step | epoch | MiB | parent | success | collisions/trial | origin |\n|---|---:|---:|---:|---|---:|---:|---|\n",
     );
     for m in store.list()? {
         let c = &m.content;
@@ -27,9 +28,15 @@ pub fn run(args: &CheckpointsArgs) -> Result<String> {
             Some(e) => (format!("{:.2}", e.success_rate), format!("{:.2}", e.collisions_per_episode)),
             None => ("—".into(), "—".into()),
         };
+        // Trained here unless the sidecar says where the weights came from (an import).
+        let origin = match store.blob_path(&c.id).map(|p| read_blob_sidecar(&p)) {
+            Ok(Ok(side)) => side.origin.unwrap_or_else(|| "trained".into()),
+            Ok(Err(e)) => format!("unreadable sidecar: {e}"),
+            Err(e) => format!("no blob: {e}"),
+        };
         let _ = writeln!(
             out,
-            "| {} | {} | {} | {:.2} | {parent} | {s} | {col} |",
+            "| {} | {} | {} | {:.2} | {parent} | {s} | {col} | {origin} |",
             c.id,
             c.step,
             c.epoch,
