@@ -354,6 +354,23 @@ fn hex_sha256(data: &[u8]) -> String {
 }
 
 #[test]
+fn a_command_line_spec_resolves_to_a_verified_blob() {
+    let dir = TempDir::new("resolve");
+    let store = CheckpointStore::open(dir.path()).unwrap();
+    assert!(matches!(store.read_verified("latest"), Err(TransferError::EmptyStore { .. })));
+    let (a, b) = (blob(5_000, 1), blob(5_000, 2));
+    let ma = store.publish(&a, draft(1), 4096, &key(1)).unwrap();
+    let mb = store.publish(&b, draft(2), 4096, &key(1)).unwrap();
+    let (m, bytes) = store.read_verified("latest").unwrap();
+    assert_eq!((m.content.id.clone(), bytes), (mb.content.id.clone(), b));
+    assert_eq!(store.read_verified(ma.content.id.as_str()).unwrap().1, a);
+    assert!(store.read_verified("not-an-id").is_err());
+    // A blob changed on disk is refused, not read.
+    std::fs::write(dir.path().join(ma.content.id.as_str()).join("blob"), blob(5_000, 3)).unwrap();
+    assert!(matches!(store.read_verified(ma.content.id.as_str()), Err(TransferError::BlobMismatch { .. })));
+}
+
+#[test]
 fn update_manifest_resigns_under_the_same_id() {
     let dir = TempDir::new("update");
     let store = CheckpointStore::open(dir.path()).unwrap();

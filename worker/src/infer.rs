@@ -13,7 +13,6 @@ use navifleet_policy::checkpoint::{SIDECAR_FILE, decode_policy_blob, load_policy
 use navifleet_policy::device::DeviceSpec;
 use navifleet_policy::torch_state::probe::{parse_inputs, probe};
 use navifleet_policy::torch_state::to_safetensors;
-use navifleet_protocol::CheckpointId;
 use navifleet_protocol::transfer::CheckpointStore;
 
 /// Flags of `infer`.
@@ -72,14 +71,8 @@ pub fn run(args: &InferArgs) -> Result<InferReport> {
                 args.checkpoint
             )
         };
-        let store = CheckpointStore::open(store)?;
-        let manifest = if args.checkpoint == "latest" {
-            store.list()?.pop().context("the checkpoint store is empty")?
-        } else {
-            store.manifest(&CheckpointId::new(args.checkpoint.as_str())?)?
-        };
-        store.verify_blob(&manifest.content.id)?;
-        decode_policy_blob(&std::fs::read(store.blob_path(&manifest.content.id)?)?, &device)?
+        let (_, blob) = CheckpointStore::open(store)?.read_verified(&args.checkpoint)?;
+        decode_policy_blob(&blob, &device)?
     };
     let bytes = std::fs::read(&args.inputs).with_context(|| format!("reading {}", args.inputs.display()))?;
     let inputs = parse_inputs(&args.inputs, &bytes)?;

@@ -87,6 +87,12 @@ pub enum TransferError {
         /// [`crate::CHECKPOINT_FORMAT_VERSION`].
         supported: u32,
     },
+    /// `latest` was asked of a store that holds no checkpoint.
+    #[error("the checkpoint store {} is empty", root.display())]
+    EmptyStore {
+        /// The store's folder.
+        root: PathBuf,
+    },
     /// The checkpoint is not in the store.
     #[error("checkpoint {id} is not in the store")]
     NotFound {

@@ -279,6 +279,24 @@ impl CheckpointStore {
         Ok(buf)
     }
 
+    /// The checkpoint a command line names — `latest` (the last of [`list`](Self::list)) or a
+    /// full id — with its blob re-hashed against the manifest and read: what a command loads is
+    /// what was signed.
+    pub fn read_verified(&self, spec: &str) -> Result<(CheckpointManifest, Vec<u8>)> {
+        let id = if spec == "latest" {
+            self.list()?
+                .pop()
+                .map(|m| m.content.id)
+                .ok_or_else(|| TransferError::EmptyStore { root: self.root.clone() })?
+        } else {
+            CheckpointId::new(spec)?
+        };
+        let manifest = self.verify_blob(&id)?;
+        let path = self.dir(&id).join(BLOB_FILE);
+        let blob = fs::read(&path).map_err(|e| TransferError::io("read", &path, e))?;
+        Ok((manifest, blob))
+    }
+
     /// Re-hashes the whole blob of `id` against the manifest (every chunk and the id).
     pub fn verify_blob(&self, id: &CheckpointId) -> Result<CheckpointManifest> {
         let manifest = self.load(id)?;

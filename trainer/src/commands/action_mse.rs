@@ -12,7 +12,6 @@ use anyhow::{Context, Result};
 use burn::tensor::Device;
 use navifleet_policy::SamplerKind;
 use navifleet_policy::checkpoint::decode_policy_blob;
-use navifleet_protocol::CheckpointId;
 use navifleet_protocol::transfer::CheckpointStore;
 use navifleet_trainer::loader::{LoaderConfig, LocalLoader};
 use navifleet_trainer::offline::{OfflineOptions, OfflineReport, evaluate_offline};
@@ -57,15 +56,8 @@ pub struct ActionMseArgs {
 
 /// Computes and prints the table.
 pub fn run(args: &ActionMseArgs) -> Result<String> {
-    let store = CheckpointStore::open(&args.store)?;
-    let manifest = if args.checkpoint == "latest" {
-        store.list()?.pop().context("the checkpoint store is empty")?
-    } else {
-        store.manifest(&CheckpointId::new(args.checkpoint.as_str())?)?
-    };
+    let (manifest, blob) = CheckpointStore::open(&args.store)?.read_verified(&args.checkpoint)?;
     let id = manifest.content.id.clone();
-    store.verify_blob(&id)?;
-    let blob = std::fs::read(store.blob_path(&id)?).context("reading the checkpoint blob")?;
     let device = Device::flex();
     let (sidecar, policy) = decode_policy_blob(&blob, &device)?;
     let cfg = policy.config().clone();

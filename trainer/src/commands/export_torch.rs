@@ -11,7 +11,6 @@ use navifleet_policy::checkpoint::{
     CARRIED_FILE, SIDECAR_FILE, blob_carried, decode_policy_blob, load_policy, write_atomic,
 };
 use navifleet_policy::torch_state::{self, OfficialModel};
-use navifleet_protocol::CheckpointId;
 use navifleet_protocol::transfer::CheckpointStore;
 
 /// Flags of `export-torch`.
@@ -46,15 +45,8 @@ pub fn run(args: &ExportTorchArgs) -> Result<String> {
         let Some(store) = &args.store else {
             bail!("{} is not a checkpoint folder; give --store DIR to export a stored checkpoint", args.checkpoint)
         };
-        let store = CheckpointStore::open(store)?;
-        let manifest = if args.checkpoint == "latest" {
-            store.list()?.pop().context("the checkpoint store is empty")?
-        } else {
-            store.manifest(&CheckpointId::new(args.checkpoint.as_str())?)?
-        };
-        let id = manifest.content.id.clone();
-        store.verify_blob(&id)?;
-        let blob = std::fs::read(store.blob_path(&id)?).context("reading the checkpoint blob")?;
+        let (manifest, blob) = CheckpointStore::open(store)?.read_verified(&args.checkpoint)?;
+        let id = manifest.content.id;
         let (sidecar, policy) = decode_policy_blob(&blob, &device)?;
         (sidecar, policy, blob_carried(&blob)?, format!("checkpoint {id}"))
     };
