@@ -268,3 +268,41 @@ fn a_small_preset_model_has_no_official_layout() {
     let e = export(&model, OfficialModel::NaviBridge, None).unwrap_err().to_string();
     assert!(e.contains("not the reference architecture") || e.contains("has no parameter"), "{e}");
 }
+
+#[test]
+fn the_official_cvae_layout_loads_into_our_cvae() {
+    use burn::tensor::Tensor;
+    use navifleet_policy::torch_state::import_cvae;
+    let device = Device::flex();
+    let cfg = PolicyConfig::small();
+    let source = cfg.init_cvae(&device).unwrap();
+    // The official file: {"net": VAEConditionalMLP.state_dict(), "ema": …}, Linears at the
+    // Sequential's even indices, weights [out, in].
+    let mut state = StateDict::new();
+    for (net, mlp) in [("encoder", &source.encoder), ("decoder", &source.decoder)] {
+        for (i, layer) in mlp.model.iter().enumerate() {
+            let w = layer.weight.val();
+            let [d_in, d_out] = w.dims();
+            let data = w.transpose().into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+            state.insert(format!("net.{net}.model.{}.weight", 2 * i), TorchTensor { shape: vec![d_out, d_in], data });
+            let b = layer.bias.as_ref().unwrap().val().into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+            state.insert(format!("net.{net}.model.{}.bias", 2 * i), TorchTensor { shape: vec![d_out], data: b });
+        }
+    }
+    state.insert("ema.shadow_params.0".into(), TorchTensor { shape: vec![1], data: vec![0.0] });
+    let loaded = import_cvae(state.clone(), cfg.init_cvae(&device).unwrap()).unwrap();
+    let cond = Tensor::<2>::ones([2, cfg.prior.cvae.condition_dim(&cfg)], &device);
+    let z = Tensor::<2>::ones([2, cfg.prior.cvae.latent_dim], &device) * 0.3;
+    let diff: f32 =
+        (source.sample(cond.clone(), z.clone()).unwrap() - loaded.sample(cond, z).unwrap()).abs().max().into_scalar();
+    assert_eq!(diff, 0.0, "the same weights give the same prior samples");
+    // An extra layer, or a missing one, is refused by name.
+    let mut extra = state.clone();
+    extra.insert("net.decoder.model.8.weight".into(), TorchTensor { shape: vec![1, 1], data: vec![0.0] });
+    let e = import_cvae(extra, cfg.init_cvae(&device).unwrap()).unwrap_err().to_string();
+    assert!(e.contains("decoder.model.8.weight") || e.contains("decoder.model.4"), "{e}");
+    let mut missing = state;
+    missing.remove("net.encoder.model.0.bias");
+    let e = import_cvae(missing, cfg.init_cvae(&device).unwrap()).unwrap_err().to_string();
+    assert!(e.contains("encoder.model.0.bias"), "{e}");
+}
