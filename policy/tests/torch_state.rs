@@ -57,8 +57,19 @@ fn assert_close(name: &str, ours: &Named, theirs: &Named, key: &str, rtol: f32, 
 
 #[test]
 fn the_official_pth_and_safetensors_give_the_official_outputs() {
+    official_outputs_on(&Device::flex());
+}
+
+/// The same parity on LibTorch (a `--features tch` build; README: the PyTorch setup).
+#[cfg(feature = "tch")]
+#[test]
+fn libtorch_gives_the_official_outputs() {
+    official_outputs_on(&navifleet_policy::device::DeviceSpec::Tch.device().unwrap());
+}
+
+fn official_outputs_on(device: &Device) {
     let Some(dir) = fixture() else { return };
-    let device = Device::flex();
+    let device = device.clone();
     let inputs = named(dir.join("inputs.safetensors"));
     let outputs = named(dir.join("outputs.safetensors"));
     for file in ["model.pth", "model.safetensors"] {
