@@ -176,7 +176,7 @@ pub fn load_policy(dir: &Path, device: &Device) -> Result<(PolicySidecar, Policy
 pub const BLOB_MAGIC: &[u8; 8] = b"NFPOLICY";
 /// Container version of [`encode_policy_blob`].
 pub const BLOB_VERSION: u32 = 1;
-/// Most sections a blob may declare (it has at most three; the bound caps a hostile header).
+/// Most sections a blob may declare (it has at most four; the bound caps a hostile header).
 const MAX_BLOB_SECTIONS: u32 = 16;
 /// Longest section name.
 const MAX_SECTION_NAME: usize = 64;
@@ -225,48 +225,59 @@ pub fn encode_policy_blob_with(
     Ok(out)
 }
 
-/// Splits a policy blob into its named sections, checking every declared length first.
-pub fn blob_sections(blob: &[u8]) -> Result<Vec<(String, &[u8])>> {
+/// Reads a policy blob's header from `r`: magic, container version and the declared sections
+/// (name, length), every field bounded before anything is allocated for it.
+fn read_blob_header(r: &mut impl std::io::Read) -> Result<Vec<(String, u64)>> {
     let bad = |reason: String| PolicyError::Store(format!("policy blob: {reason}"));
-    let mut at = 0usize;
-    let mut take = |n: usize| -> Result<&[u8]> {
-        let end = at.checked_add(n).filter(|e| *e <= blob.len()).ok_or_else(|| bad("truncated header".into()))?;
-        let s = &blob[at..end];
-        at = end;
-        Ok(s)
-    };
-    if take(8)? != BLOB_MAGIC {
+    let mut take = |buf: &mut [u8]| r.read_exact(buf).map_err(|_| bad("truncated header".into()));
+    let mut fixed = [0u8; 16];
+    take(&mut fixed)?;
+    if &fixed[..8] != BLOB_MAGIC {
         return Err(bad("not a navifleet policy blob (bad magic)".into()));
     }
-    let u32_of = |b: &[u8]| u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-    let version = u32_of(take(4)?);
+    let version = u32::from_le_bytes([fixed[8], fixed[9], fixed[10], fixed[11]]);
     if version != BLOB_VERSION {
         return Err(bad(format!("container version {version} is not supported (expects {BLOB_VERSION})")));
     }
-    let count = u32_of(take(4)?);
+    let count = u32::from_le_bytes([fixed[12], fixed[13], fixed[14], fixed[15]]);
     if count > MAX_BLOB_SECTIONS {
         return Err(bad(format!("declares {count} sections, at most {MAX_BLOB_SECTIONS} allowed")));
     }
     let mut heads = Vec::with_capacity(count as usize);
     for _ in 0..count {
-        let b = take(2)?;
-        let name_len = usize::from(u16::from_le_bytes([b[0], b[1]]));
+        let mut l = [0u8; 2];
+        take(&mut l)?;
+        let name_len = usize::from(u16::from_le_bytes(l));
         if name_len > MAX_SECTION_NAME {
             return Err(bad(format!("section name of {name_len} bytes")));
         }
-        let name = std::str::from_utf8(take(name_len)?).map_err(|_| bad("section name is not UTF-8".into()))?;
-        let mut l = [0u8; 8];
-        l.copy_from_slice(take(8)?);
-        heads.push((name.to_owned(), u64::from_le_bytes(l)));
+        let mut name = vec![0u8; name_len];
+        take(&mut name)?;
+        let name = String::from_utf8(name).map_err(|_| bad("section name is not UTF-8".into()))?;
+        let mut len = [0u8; 8];
+        take(&mut len)?;
+        heads.push((name, u64::from_le_bytes(len)));
     }
+    Ok(heads)
+}
+
+/// Splits a policy blob into its named sections, checking every declared length first.
+pub fn blob_sections(blob: &[u8]) -> Result<Vec<(String, &[u8])>> {
+    let bad = |reason: String| PolicyError::Store(format!("policy blob: {reason}"));
+    let mut rest = blob;
+    let heads = read_blob_header(&mut rest)?;
     let mut out = Vec::with_capacity(heads.len());
     for (name, len) in heads {
         let len = usize::try_from(len).map_err(|_| bad(format!("section {name} is too large")))?;
-        let body = take(len).map_err(|_| bad(format!("section {name} declares {len} bytes past the end")))?;
+        if len > rest.len() {
+            return Err(bad(format!("section {name} declares {len} bytes past the end")));
+        }
+        let (body, tail) = rest.split_at(len);
         out.push((name, body));
+        rest = tail;
     }
-    if at != blob.len() {
-        return Err(bad(format!("{} trailing bytes", blob.len() - at)));
+    if !rest.is_empty() {
+        return Err(bad(format!("{} trailing bytes", rest.len())));
     }
     Ok(out)
 }
@@ -311,44 +322,32 @@ pub fn read_blob_sidecar(file: &Path) -> Result<PolicySidecar> {
     use std::io::{Read, Seek, SeekFrom};
     let io = |source| PolicyError::Io { path: file.to_path_buf(), source };
     let bad = |reason: String| PolicyError::Store(format!("policy blob {}: {reason}", file.display()));
-    let mut f = fs::File::open(file).map_err(io)?;
-    let mut fixed = [0u8; 16];
-    f.read_exact(&mut fixed).map_err(io)?;
-    if &fixed[..8] != BLOB_MAGIC {
-        return Err(bad("not a navifleet policy blob (bad magic)".into()));
-    }
-    let count = u32::from_le_bytes([fixed[12], fixed[13], fixed[14], fixed[15]]);
-    if count > MAX_BLOB_SECTIONS {
-        return Err(bad(format!("declares {count} sections, at most {MAX_BLOB_SECTIONS} allowed")));
-    }
-    let mut offset = 0u64;
-    let mut found = None;
-    for _ in 0..count {
-        let mut l = [0u8; 2];
-        f.read_exact(&mut l).map_err(io)?;
-        let name_len = usize::from(u16::from_le_bytes(l));
-        if name_len > MAX_SECTION_NAME {
-            return Err(bad(format!("section name of {name_len} bytes")));
+    let mut f = std::io::BufReader::new(fs::File::open(file).map_err(io)?);
+    let heads = read_blob_header(&mut f)?;
+    let mut at = f.stream_position().map_err(io)?;
+    for (name, len) in heads {
+        if name == SIDECAR_FILE {
+            if len > MAX_SIDECAR_BYTES {
+                return Err(bad(format!("a sidecar of {len} bytes")));
+            }
+            f.seek(SeekFrom::Start(at)).map_err(io)?;
+            let mut json = vec![0u8; len as usize];
+            f.read_exact(&mut json).map_err(io)?;
+            return PolicySidecar::from_json(&json, Path::new(SIDECAR_FILE));
         }
-        let mut name = vec![0u8; name_len];
-        f.read_exact(&mut name).map_err(io)?;
-        let mut len = [0u8; 8];
-        f.read_exact(&mut len).map_err(io)?;
-        let len = u64::from_le_bytes(len);
-        if found.is_none() && name == SIDECAR_FILE.as_bytes() {
-            found = Some((offset, len));
-        }
-        offset = offset.checked_add(len).ok_or_else(|| bad("section lengths overflow".into()))?;
+        at = at.checked_add(len).ok_or_else(|| bad("section lengths overflow".into()))?;
     }
-    let (at, len) = found.ok_or_else(|| bad(format!("section {SIDECAR_FILE} is missing")))?;
-    if len > MAX_SIDECAR_BYTES {
-        return Err(bad(format!("a sidecar of {len} bytes")));
+    Err(bad(format!("section {SIDECAR_FILE} is missing")))
+}
+
+/// The [`CARRIED_FILE`] of a policy folder, parsed (`None` for a policy trained here).
+pub fn load_policy_carried(dir: &Path) -> Result<Option<crate::torch_state::Carried>> {
+    let path = dir.join(CARRIED_FILE);
+    match fs::read(&path) {
+        Ok(bytes) => Ok(Some(crate::torch_state::file::parse_safetensors(&path, &bytes)?.into_iter().collect())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(source) => Err(PolicyError::Io { path, source }),
     }
-    let body = f.stream_position().map_err(io)? + at;
-    f.seek(SeekFrom::Start(body)).map_err(io)?;
-    let mut json = vec![0u8; len as usize];
-    f.read_exact(&mut json).map_err(io)?;
-    PolicySidecar::from_json(&json, Path::new(SIDECAR_FILE))
 }
 
 /// The [`CARRIED_FILE`] section of a policy blob, parsed (`None` for a policy trained here).

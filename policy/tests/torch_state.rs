@@ -9,7 +9,7 @@ use std::path::PathBuf;
 
 use burn::tensor::Device;
 use navifleet_policy::PolicyConfig;
-use navifleet_policy::torch_state::probe::{Named, parse_inputs, probe};
+use navifleet_policy::torch_state::probe::{Named, probe, read_inputs};
 use navifleet_policy::torch_state::{OfficialModel, StateDict, export, import, read_state_dict};
 
 fn fixture() -> Option<PathBuf> {
@@ -32,7 +32,7 @@ fn fixture() -> Option<PathBuf> {
 }
 
 fn named(path: PathBuf) -> Named {
-    parse_inputs(&path, &std::fs::read(&path).unwrap()).unwrap()
+    read_inputs(&path).unwrap()
 }
 
 fn import_file(path: PathBuf, device: &Device) -> navifleet_policy::torch_state::Imported {
@@ -316,4 +316,30 @@ fn the_official_cvae_layout_loads_into_our_cvae() {
     missing.remove("net.encoder.model.0.bias");
     let e = import_cvae(missing, cfg.init_cvae(&device).unwrap()).unwrap_err().to_string();
     assert!(e.contains("encoder.model.0.bias"), "{e}");
+}
+
+#[test]
+fn probe_refuses_inputs_of_the_wrong_shape() {
+    let device = Device::flex();
+    let cfg = PolicyConfig::small();
+    let model = cfg.init_model(&device).unwrap();
+    let [w, h] = cfg.image_size;
+    let t = |shape: Vec<usize>| TorchTensor { data: vec![0.5; shape.iter().product()], shape };
+    let mut inputs = Named::new();
+    inputs.insert("obs_img_raw".into(), t(vec![1, 12, h, w]));
+    inputs.insert("goal_img_raw".into(), t(vec![1, 3, h, w]));
+    inputs.insert("input_goal_mask".into(), t(vec![1]));
+    inputs.insert("x".into(), t(vec![1, 8, 2]));
+    inputs.insert("t".into(), t(vec![1]));
+    assert_eq!(probe(&model, &inputs, &device).unwrap().len(), 6);
+    for (name, shape) in
+        [("x", vec![1, 6, 2]), ("t", vec![2]), ("obs_img_raw", vec![1, 9, h, w]), ("goal_img_raw", vec![1, 3, 8])]
+    {
+        let mut bad = inputs.clone();
+        bad.insert(name.into(), t(shape));
+        assert!(probe(&model, &bad, &device).is_err(), "{name}");
+    }
+    let mut missing = inputs;
+    missing.remove("t");
+    assert!(probe(&model, &missing, &device).unwrap_err().to_string().contains("input t is missing"));
 }

@@ -74,15 +74,17 @@ impl AdaptationConfig {
     }
 }
 
-/// Largest half-diagonal of a parked vehicle ([`candidate`]'s outdoor sizes).
-const VEHICLE_REACH_M: f64 = 2.61;
+/// Half length and half width ranges of a parked vehicle, metres.
+const VEHICLE_HALF_LENGTH_M: [f64; 2] = [2.0, 2.4];
+const VEHICLE_HALF_WIDTH_M: [f64; 2] = [0.85, 1.0];
 
 /// One candidate obstacle: a box with its material. `room_m` is how far its footprint may reach
 /// from `center` before it would crowd the route's start or goal: outdoors a parked vehicle where
 /// there is room for one, street furniture (bins, barriers, planters) on a route too short for it.
 fn candidate(rng: &mut ChaCha8Rng, kind: SceneKind, center: Point, heading: f64, room_m: f64) -> (Obstacle, Material) {
     match kind {
-        SceneKind::Outdoor if room_m < VEHICLE_REACH_M => {
+        // The largest vehicle's half-diagonal must fit the room.
+        SceneKind::Outdoor if room_m < VEHICLE_HALF_LENGTH_M[1].hypot(VEHICLE_HALF_WIDTH_M[1]) => {
             let colours = [[40, 110, 60], [90, 90, 96], [230, 120, 30], [200, 40, 40], [30, 70, 160]];
             let base = colours[index(rng, colours.len())];
             let mat = Material { base, accent: [235, 235, 235], pattern: Pattern::Bands, scale_m: 0.4 };
@@ -121,7 +123,10 @@ fn candidate(rng: &mut ChaCha8Rng, kind: SceneKind, center: Point, heading: f64,
             };
             let ob = Obstacle::Box {
                 center,
-                half_extents: [uniform(rng, 2.0, 2.4), uniform(rng, 0.85, 1.0)],
+                half_extents: [
+                    uniform(rng, VEHICLE_HALF_LENGTH_M[0], VEHICLE_HALF_LENGTH_M[1]),
+                    uniform(rng, VEHICLE_HALF_WIDTH_M[0], VEHICLE_HALF_WIDTH_M[1]),
+                ],
                 yaw: heading + uniform(rng, -0.3, 0.3),
                 height_m: uniform(rng, 1.4, 1.9),
                 material: 0,

@@ -226,7 +226,7 @@ fn the_official_pth_through_import_torch_and_infer_gives_the_official_outputs() 
         &["infer", "--checkpoint", "official", "--inputs", &inputs, "--out", "ours.safetensors"],
         dir,
     ));
-    let read = |p: &Path| navifleet_policy::torch_state::probe::parse_inputs(p, &std::fs::read(p).unwrap()).unwrap();
+    let read = |p: &Path| navifleet_policy::torch_state::probe::read_inputs(p).unwrap();
     let (ours, theirs) = (read(&dir.join("ours.safetensors")), read(&fixture.join("outputs.safetensors")));
     for name in ["c", "dist", "unet_out", "c_goalmasked", "states0", "states1"] {
         let (a, b) = (&ours[name], &theirs[&format!("{name}_nofastpath")]);

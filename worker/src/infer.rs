@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use navifleet_policy::checkpoint::{SIDECAR_FILE, decode_policy_blob, load_policy, write_atomic};
 use navifleet_policy::device::DeviceSpec;
-use navifleet_policy::torch_state::probe::{parse_inputs, probe};
+use navifleet_policy::torch_state::probe::{probe, read_inputs};
 use navifleet_policy::torch_state::to_safetensors;
 use navifleet_protocol::transfer::CheckpointStore;
 
@@ -74,8 +74,7 @@ pub fn run(args: &InferArgs) -> Result<InferReport> {
         let (_, blob) = CheckpointStore::open(store)?.read_verified(&args.checkpoint)?;
         decode_policy_blob(&blob, &device)?
     };
-    let bytes = std::fs::read(&args.inputs).with_context(|| format!("reading {}", args.inputs.display()))?;
-    let inputs = parse_inputs(&args.inputs, &bytes)?;
+    let inputs = read_inputs(&args.inputs)?;
     let outputs = probe(policy.model(), &inputs, &device)?;
     let named: Vec<_> = outputs.into_iter().collect();
     write_atomic(&args.out, &to_safetensors(&named)?)?;

@@ -11,8 +11,8 @@
 //! [`VisionEncoder::fuse`]) so that deployment can cache per-frame tokens and only encode the
 //! newest frame.
 //!
-//! The module tree mirrors the PyTorch state dict (see `torch_keys.tsv` and the test that maps
-//! every parameter onto it), so importing the official weights is a renaming: drop the leading
+//! The module tree mirrors the PyTorch state dict (`torch_state::keys` maps every official key
+//! onto it, and its test checks the whole model), so importing the official weights is a renaming: drop the leading
 //! underscores, skip the enum variant segment, `gamma/beta` ↔ `weight/bias` for the norms,
 //! `in_proj.{weight,bias}` ↔ `in_proj_{weight,bias}`, and transpose every Linear weight.
 

@@ -1,9 +1,9 @@
-//! Tests of the assembled `VisionEncoder`: parameter counts, the state-dict mapping, masking,
+//! Tests of the assembled `VisionEncoder`: parameter counts, masking,
 //! composition of the public pieces, pooling, dropout behaviour and shape errors.
 
 #![allow(clippy::unwrap_used)] // a panic in a test is its failure report
 
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::Module;
 use burn::tensor::{Bool, Device, Distribution, Tensor, TensorData};
 
 use super::*;
@@ -49,78 +49,6 @@ fn small_preset_has_625_360_params_and_the_right_output_shape() {
     assert_eq!(enc.num_params(), 625_360);
     let c = enc.try_forward(images(2, 3 * F, 96, &dev), images(2, 3, 96, &dev), mask(&[0.0, 1.0], &dev)).unwrap();
     assert_eq!(c.dims(), [2, 128]);
-}
-
-/// Collects `(path, shape)` of every float parameter, leaving out enum variant segments.
-#[derive(Default)]
-struct Paths {
-    stack: Vec<Option<String>>,
-    out: Vec<(String, Vec<usize>)>,
-}
-
-impl ModuleVisitor for Paths {
-    fn enter_module(&mut self, name: &str, container_type: &str) {
-        self.stack.push((!container_type.starts_with("Enum:")).then(|| name.to_string()));
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.stack.pop();
-    }
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        let path: Vec<&str> = self.stack.iter().flatten().map(String::as_str).collect();
-        self.out.push((path.join("."), param.val().dims().to_vec()));
-    }
-}
-
-/// Our parameter path → the PyTorch key and shape (the renaming an importer applies).
-fn torch_name(path: &str, shape: &[usize]) -> (String, String) {
-    let parts: Vec<&str> = path.split('.').collect();
-    let backbone = matches!(parts[0], "obs_encoder" | "goal_encoder");
-    let last = parts.len() - 1;
-    let mut key = vec!["vision_encoder".to_string()];
-    for (i, p) in parts.iter().enumerate() {
-        let p = match *p {
-            "gamma" => "weight",
-            "beta" => "bias",
-            other => other,
-        };
-        let named = i > 0 && i < last && p.parse::<usize>().is_err();
-        key.push(if backbone && named { format!("_{p}") } else { p.to_string() });
-    }
-    let mut key = key.join(".");
-    key = key.replace("self_attn.in_proj.weight", "self_attn.in_proj_weight");
-    key = key.replace("self_attn.in_proj.bias", "self_attn.in_proj_bias");
-    let linear = !backbone && shape.len() == 2;
-    let dims: Vec<String> = match linear {
-        true => shape.iter().rev().map(usize::to_string).collect(),
-        false => shape.iter().map(usize::to_string).collect(),
-    };
-    (key, dims.join("x"))
-}
-
-#[test]
-fn every_parameter_maps_onto_the_official_state_dict() {
-    let enc = PolicyConfig::reference().encoder.init(F, &Device::flex());
-    let mut paths = Paths::default();
-    enc.visit(&mut paths);
-    let mut ours: Vec<String> = paths
-        .out
-        .iter()
-        .map(|(p, s)| {
-            let (k, shape) = torch_name(p, s);
-            format!("{k}\t{shape}")
-        })
-        .collect();
-    let mut theirs: Vec<String> = include_str!("torch_keys.tsv")
-        .lines()
-        .filter(|l| !l.starts_with('#') && !l.is_empty())
-        .map(str::to_string)
-        .collect();
-    ours.sort();
-    theirs.sort();
-    let missing: Vec<_> = theirs.iter().filter(|k| !ours.contains(k)).collect();
-    let extra: Vec<_> = ours.iter().filter(|k| !theirs.contains(k)).collect();
-    assert!(missing.is_empty() && extra.is_empty(), "missing {missing:?}\nextra {extra:?}");
-    assert_eq!(ours.len(), 474);
 }
 
 #[test]

@@ -21,7 +21,7 @@ pub const DATA_PARALLEL_PREFIX: &str = "module.";
 const POS_ENC_TOLERANCE: f32 = 1e-5;
 
 /// Official tensors with no parameter of ours (the dead `_fc` heads and `sa_layer` template,
-/// and the `pos_enc` buffer), in the official order.
+/// and the `pos_enc` buffer), by name (their order carries no meaning).
 pub type Carried = Vec<(String, TorchTensor)>;
 
 /// What [`import`] produced.
@@ -314,4 +314,37 @@ pub fn export(
         out.push((k.key, tensor));
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Device;
+
+    use super::*;
+    use crate::config::PolicyConfig;
+
+    /// Every parameter of the reference network is exactly one official key's, at the shape
+    /// its layout gives, and no official parameter key is left over (NoMaD: the states head).
+    #[test]
+    fn the_official_keys_cover_the_reference_network_exactly() {
+        let model = PolicyConfig::reference().init_model(&Device::flex()).unwrap();
+        let mut collector = Collector::default();
+        model.visit(&mut collector);
+        let ours: std::collections::BTreeMap<String, Vec<usize>> =
+            collector.out.into_iter().map(|(p, (shape, _))| (p, shape)).collect();
+        let mapped = |official| -> std::collections::BTreeMap<String, Vec<usize>> {
+            official_keys(official)
+                .into_iter()
+                .filter_map(|k| match k.role {
+                    Role::Param { path, layout } => Some((path, layout.our_shape(&k.shape))),
+                    _ => None,
+                })
+                .collect()
+        };
+        assert_eq!(ours.len(), 634);
+        assert_eq!(mapped(OfficialModel::NaviBridge), ours);
+        let nomad = mapped(OfficialModel::Nomad);
+        assert_eq!(nomad.len(), 628);
+        assert!(ours.iter().all(|(p, s)| p.starts_with("states_pred_net.") || nomad.get(p) == Some(s)));
+    }
 }

@@ -39,7 +39,8 @@ pub enum Container {
     Safetensors,
 }
 
-fn bad(path: &Path, reason: impl Into<String>) -> PolicyError {
+/// A [`PolicyError::TorchFile`] for `path`.
+pub(super) fn bad(path: &Path, reason: impl Into<String>) -> PolicyError {
     PolicyError::TorchFile { path: path.to_path_buf(), reason: reason.into() }
 }
 
@@ -108,7 +109,8 @@ fn dtype_name(d: DType) -> &'static str {
     }
 }
 
-fn le_f32(bytes: &[u8]) -> Vec<f32> {
+/// Little-endian float32 bytes as values.
+pub(super) fn le_f32(bytes: &[u8]) -> Vec<f32> {
     bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 

@@ -19,26 +19,26 @@ use std::path::Path;
 
 use burn::tensor::{Device, Tensor, TensorData};
 
-use super::file::{MAX_FILE_BYTES, MAX_TENSORS, TorchTensor};
+use super::file::{MAX_FILE_BYTES, MAX_TENSORS, TorchTensor, bad, le_f32};
 use crate::error::{PolicyError, Result};
 use crate::model::NaviBridge;
-
-/// ImageNet channel means and deviations, as the official training loop normalises frames.
-const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
-const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+use crate::processor::{IMAGENET_MEAN, IMAGENET_STD};
 
 /// Named tensors of a probe file, as float32 (integer masks converted).
 pub type Named = BTreeMap<String, TorchTensor>;
 
-fn bad(path: &Path, reason: impl Into<String>) -> PolicyError {
-    PolicyError::TorchFile { path: path.to_path_buf(), reason: reason.into() }
+/// Reads a safetensors file of inputs (see [`parse_inputs`]), its size checked before it is read.
+pub fn read_inputs(path: &Path) -> Result<Named> {
+    let io = |source| PolicyError::Io { path: path.to_path_buf(), source };
+    let len = std::fs::metadata(path).map_err(io)?.len();
+    if len > MAX_FILE_BYTES {
+        return Err(bad(path, format!("{len} bytes is more than the {MAX_FILE_BYTES} an input file may have")));
+    }
+    parse_inputs(path, &std::fs::read(path).map_err(io)?)
 }
 
 /// Parses a safetensors file of inputs: float32, float64, int64 and int32 tensors, as float32.
 pub fn parse_inputs(path: &Path, bytes: &[u8]) -> Result<Named> {
-    if bytes.len() as u64 > MAX_FILE_BYTES {
-        return Err(bad(path, "larger than a state dict may be"));
-    }
     let st =
         safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(path, format!("not a safetensors file: {e}")))?;
     if st.len() > MAX_TENSORS {
@@ -48,9 +48,7 @@ pub fn parse_inputs(path: &Path, bytes: &[u8]) -> Result<Named> {
     for (name, v) in st.tensors() {
         let d = v.data();
         let data: Vec<f32> = match v.dtype() {
-            safetensors::Dtype::F32 => {
-                d.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
-            }
+            safetensors::Dtype::F32 => le_f32(d),
             safetensors::Dtype::F64 => {
                 d.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32).collect()
             }
@@ -128,7 +126,8 @@ pub fn probe(model: &NaviBridge, inputs: &Named, device: &Device) -> Result<Name
     shaped(&obs, &[b, None, None, None], "obs_img")?;
     shaped(&goal, &[b, Some(3), None, None], "goal_img")?;
     shaped(mask, &[b], "input_goal_mask")?;
-    shaped(x, &[b, None, Some(2)], "x")?;
+    // The UNet's down/up path needs the trajectory length it was built for.
+    shaped(x, &[b, Some(model.states_pred_net.len_traj_pred), Some(2)], "x")?;
     shaped(t, &[b], "t")?;
     let enc = &model.vision_encoder;
     let (obs, goal): (Tensor<4>, Tensor<4>) = (tensor(&obs, device), tensor(&goal, device));

@@ -1,7 +1,6 @@
 //! Parity of the channels-last implementation with a plain torch-layout reference, of the fast
-//! paths with the plain forward, and of the parameter tree with the official state dict.
+//! paths with the plain forward (the parameter tree against the official state dict: `torch_state`).
 
-use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor, TensorData, Tolerance};
 
 use super::tests::{inputs, reference_unet};
@@ -109,99 +108,4 @@ fn one_condition_broadcasts_over_samples() {
     let cond = m.precompute_cond(c1.clone());
     let repeated = m.forward(s.clone(), k.clone(), c1.repeat_dim(0, 5));
     assert_close(m.forward_with_cond(s, k, &cond), repeated);
-}
-
-/// Every parameter's dotted path and shape.
-#[derive(Default)]
-struct Shapes {
-    path: Vec<String>,
-    found: Vec<(String, Vec<usize>)>,
-}
-
-impl ModuleVisitor for Shapes {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.path.push(name.to_string());
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.path.pop();
-    }
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        self.found.push((self.path.join("."), param.dims().to_vec()));
-    }
-}
-
-/// The module doc's key table as code: official key → (our path, our shape from torch's).
-fn map_torch_key(key: &str, torch_shape: &[usize]) -> (String, Vec<usize>) {
-    let key = key.strip_prefix("noise_pred_net.").unwrap();
-    let parts: Vec<&str> = key.split('.').collect();
-    let mut out: Vec<String> = Vec::new();
-    let mut i = 0;
-    let mut upsample = false;
-    while i < parts.len() {
-        let p = parts[i];
-        match (p, parts.get(i + 1).copied()) {
-            ("diffusion_step_encoder", Some(n)) => {
-                out.push(format!("{p}.{}", if n == "1" { "linear1" } else { "linear2" }));
-                i += 2;
-                continue;
-            }
-            ("down_modules" | "up_modules", Some(stage)) => {
-                let j = parts[i + 2];
-                let child = match j {
-                    "2" if p == "down_modules" => "downsample".to_string(),
-                    "2" => {
-                        upsample = true;
-                        "upsample".to_string()
-                    }
-                    j => format!("res.{j}"),
-                };
-                out.push(format!("{p}.{stage}.{child}"));
-                i += 3;
-                continue;
-            }
-            ("final_conv", Some("0")) => out.push("final_conv.block".into()),
-            ("final_conv", Some(_)) => out.push("final_conv.proj".into()),
-            ("block", Some("0")) => out.push("conv".into()),
-            ("block", Some(_)) => out.push("norm".into()),
-            ("cond_encoder", Some(_)) => out.push("cond_encoder".into()),
-            _ => {
-                out.push(p.to_string());
-                i += 1;
-                continue;
-            }
-        }
-        i += 2;
-    }
-    let mut path = out.join(".");
-    if path.contains(".norm.") {
-        path = path.replace(".norm.weight", ".norm.gamma").replace(".norm.bias", ".norm.beta");
-    }
-    let shape = match torch_shape {
-        [o, i] => vec![*i, *o],
-        [a, b, k] if upsample => vec![*k, *a, *b],
-        [o, i, k] => vec![*k, *i, *o],
-        s => s.to_vec(),
-    };
-    (path, shape)
-}
-
-#[test]
-fn every_official_tensor_has_a_counterpart_of_the_documented_shape() {
-    let m = reference_unet(&Device::flex());
-    let mut shapes = Shapes::default();
-    m.visit(&mut shapes);
-    let mut ours: Vec<(String, Vec<usize>)> = shapes.found;
-    let mut mapped: Vec<(String, Vec<usize>)> = include_str!("torch_keys.tsv")
-        .lines()
-        .filter(|l| !l.starts_with('#'))
-        .map(|line| {
-            let (key, shape) = line.split_once('\t').unwrap();
-            let shape: Vec<usize> = shape.split('x').map(|d| d.parse().unwrap()).collect();
-            map_torch_key(key, &shape)
-        })
-        .collect();
-    assert_eq!(mapped.len(), 148);
-    ours.sort();
-    mapped.sort();
-    assert_eq!(ours, mapped);
 }

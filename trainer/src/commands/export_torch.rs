@@ -8,7 +8,7 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use navifleet_policy::Method;
 use navifleet_policy::checkpoint::{
-    CARRIED_FILE, SIDECAR_FILE, blob_carried, decode_policy_blob, load_policy, write_atomic,
+    SIDECAR_FILE, blob_carried, decode_policy_blob, load_policy, load_policy_carried, write_atomic,
 };
 use navifleet_policy::torch_state::{self, OfficialModel};
 use navifleet_protocol::transfer::CheckpointStore;
@@ -33,13 +33,7 @@ pub fn run(args: &ExportTorchArgs) -> Result<String> {
     let folder = PathBuf::from(&args.checkpoint);
     let (sidecar, policy, carried, source) = if folder.join(SIDECAR_FILE).is_file() {
         let (sidecar, policy) = load_policy(&folder, &device)?;
-        let carried = match std::fs::read(folder.join(CARRIED_FILE)) {
-            Ok(bytes) => {
-                Some(torch_state::file::parse_safetensors(&folder.join(CARRIED_FILE), &bytes)?.into_iter().collect())
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-            Err(e) => return Err(e).with_context(|| format!("reading {}", folder.join(CARRIED_FILE).display())),
-        };
+        let carried = load_policy_carried(&folder)?;
         (sidecar, policy, carried, folder.display().to_string())
     } else {
         let Some(store) = &args.store else {

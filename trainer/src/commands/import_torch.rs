@@ -14,7 +14,6 @@ use navifleet_policy::torch_state::{self, OfficialModel};
 use navifleet_policy::{ActionStats, Method, PolicyConfig, PriorKind};
 use navifleet_protocol::WireActionStats;
 use navifleet_protocol::transfer::{CheckpointStore, ManifestDraft};
-use sha2::{Digest, Sha256};
 
 use navifleet_trainer::publish::{now_ms, wire_prior};
 
@@ -36,17 +35,6 @@ pub enum MethodArg {
     Ddpm,
 }
 
-/// A prior for the bridge.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum PriorArg {
-    /// x_T from a standard normal.
-    Gaussian,
-    /// The rule-based prior (uses the states head).
-    Rule,
-    /// The learned CVAE prior (`--cvae`).
-    Cvae,
-}
-
 /// Flags of `import-torch`.
 #[derive(Debug, clap::Args)]
 pub struct ImportTorchArgs {
@@ -64,9 +52,9 @@ pub struct ImportTorchArgs {
     /// it (`finetune --from`); the states head starts from its initial values.
     #[arg(long, value_enum)]
     pub method: Option<MethodArg>,
-    /// The prior the policy starts its bridge from (bridge policies only).
-    #[arg(long, value_enum, default_value = "gaussian")]
-    pub prior: PriorArg,
+    /// The prior the policy starts its bridge from (gaussian, rule, cvae; bridge policies only).
+    #[arg(long, value_name = "PRIOR", default_value = "gaussian")]
+    pub prior: PriorKind,
     /// The official CVAE prior checkpoint (`{"net": state_dict, "ema": …}` or its bare
     /// `state_dict`); required with `--prior cvae`.
     #[arg(long, value_name = "FILE")]
@@ -103,10 +91,7 @@ pub fn parse_action_stats(text: &str) -> Result<ActionStats> {
 }
 
 fn sha256_file(path: &Path) -> Result<String> {
-    let mut f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let mut h = Sha256::new();
-    std::io::copy(&mut f, &mut h).with_context(|| format!("reading {}", path.display()))?;
-    Ok(hex::encode(h.finalize()))
+    Ok(hex::encode(navifleet_dataset::file_sha256(path)?))
 }
 
 /// Imports the state dict; nothing is written unless every check passed.
@@ -121,16 +106,9 @@ pub fn run(args: &ImportTorchArgs) -> Result<String> {
         Some(MethodArg::Bridge) => Method::Bridge,
         Some(MethodArg::Ddpm) => Method::Ddpm,
     };
-    let prior = match args.prior {
-        PriorArg::Gaussian => PriorKind::Gaussian,
-        PriorArg::Rule => PriorKind::Rule,
-        PriorArg::Cvae => PriorKind::Cvae,
-    };
+    let prior = args.prior;
     if method == Method::Ddpm && prior != PriorKind::Gaussian {
-        bail!(
-            "--model nomad is a DDPM policy, which starts from Gaussian noise: --prior {:?} does not apply",
-            args.prior
-        );
+        bail!("a DDPM policy starts from Gaussian noise: --prior {prior} does not apply");
     }
     if (prior == PriorKind::Cvae) != args.cvae.is_some() {
         bail!("--cvae FILE goes with --prior cvae, and only with it");
