@@ -106,14 +106,9 @@ pub enum Error {
         reason: String,
     },
 
-    /// A ROS 2 CDR payload could not be encoded or decoded.
-    #[error("CDR {type_name}: {reason}")]
-    Cdr {
-        /// ROS type name, e.g. `nav_msgs/msg/Odometry`.
-        type_name: &'static str,
-        /// What was wrong.
-        reason: String,
-    },
+    /// A ROS 2 payload could not be encoded or decoded, or a definition is wrong.
+    #[error(transparent)]
+    Ros(#[from] navifleet_ros2::Error),
 
     /// An image could not be decoded, encoded or converted.
     #[error("image {context}: {reason}")]

@@ -19,6 +19,7 @@ use navifleet_protocol::{MAX_GROUP_LEN, MAX_ROBOT_GROUPS, NetworkConfig, RobotId
 use serde::{Deserialize, Serialize};
 
 use crate::error::{AgentError, Result};
+use crate::ros2env::Ros2EnvConfig;
 use crate::simenv::SimEnvConfig;
 use crate::slots::Backoff;
 use crate::spool::SpoolConfig;
@@ -265,10 +266,12 @@ impl Default for StatusConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EnvironmentKind {
-    /// The built-in simulator (`[environment.sim]`). A real robot links the library and passes
-    /// its own `Environment` to `agent::run`.
+    /// The built-in simulator (`[environment.sim]`).
     #[default]
     Sim,
+    /// A ROS 2 robot over rmw_zenoh (`[environment.ros2]`). Other robots link the library and
+    /// pass their own `Environment` to `agent::run`.
+    Ros2,
 }
 
 /// `[environment]`.
@@ -279,6 +282,8 @@ pub struct EnvironmentConfig {
     pub kind: EnvironmentKind,
     /// The simulator's episodes.
     pub sim: SimEnvConfig,
+    /// The ROS 2 robot.
+    pub ros2: Ros2EnvConfig,
 }
 
 impl AgentConfig {
@@ -304,6 +309,7 @@ impl AgentConfig {
         rebase(&mut self.checkpoints.state_file);
         rebase(&mut self.spool.dir);
         self.environment.sim.config_file.iter_mut().for_each(rebase);
+        rebase(&mut self.environment.ros2.topomap);
     }
 
     /// The robot id.
@@ -463,6 +469,7 @@ impl AgentConfig {
         }
         match self.environment.kind {
             EnvironmentKind::Sim => self.environment.sim.validate(),
+            EnvironmentKind::Ros2 => self.environment.ros2.validate(),
         }
     }
 }

@@ -42,6 +42,7 @@ pub mod loader;
 pub mod persist;
 pub mod pilot;
 pub mod recorder;
+pub mod ros2env;
 pub mod simenv;
 pub mod slots;
 pub mod spool;

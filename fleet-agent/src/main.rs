@@ -18,6 +18,8 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use navifleet_agent::agent::{AgentParts, run};
 use navifleet_agent::config::{AgentConfig, EnvironmentKind};
+use navifleet_agent::environment::Environment;
+use navifleet_agent::ros2env::Ros2Environment;
 use navifleet_agent::simenv::SimEnvironment;
 use navifleet_agent::spool::Spool;
 use navifleet_agent::upload::Uploader;
@@ -205,8 +207,12 @@ fn run_agent(args: &AgentArgs) -> Result<String> {
     cfg.trusted_keys().context("loading the trusted trainer keys")?;
     let keys = args.net.keys()?;
     let robot = cfg.robot_id()?;
-    let environment = match cfg.environment.kind {
+    let environment: Box<dyn Environment> = match cfg.environment.kind {
         EnvironmentKind::Sim => Box::new(SimEnvironment::new(&cfg.environment.sim, cfg.control.rate_hz)?),
+        EnvironmentKind::Ros2 => Box::new(
+            Ros2Environment::new(&cfg.environment.ros2, cfg.control.rate_hz)
+                .context("joining the robot's ROS 2 graph")?,
+        ),
     };
     let spool = if cfg.recording.enabled {
         Some(Spool::open(&cfg.spool.dir, cfg.spool_config()).context("opening the episode spool")?)

@@ -14,7 +14,6 @@
 //! cut off at any byte can be recovered to whole ticks. The metadata record [`META_RECORD`]
 //! carries [`EpisodeMeta`].
 
-pub(crate) mod cdr;
 mod frame;
 mod meta;
 mod reader;

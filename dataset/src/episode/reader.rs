@@ -10,7 +10,6 @@ use std::sync::Arc;
 
 use image::RgbImage;
 
-use super::cdr::{self, CompressedImage, Odometry, PolicyStepMsg, Twist};
 use super::frame::{Cmd, ControlSource, Frame, Odom, PolicyOutput};
 use super::meta::{EpisodeMeta, META_RECORD};
 use super::schemas::same_type;
@@ -19,6 +18,7 @@ use crate::error::{Error, Result};
 use crate::image_io;
 use crate::limits::ReadLimits;
 use crate::mcapio::{self, Fetcher, Item, MsgLoc};
+use navifleet_ros2::msgs::{self as cdr, CompressedImage, Odometry, PolicyStepMsg, Twist};
 
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum Kind {

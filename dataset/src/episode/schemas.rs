@@ -1,117 +1,34 @@
-//! ROS 2 message definitions and channel metadata written into episode files.
+//! Channel metadata of episode files: the ROS 2 schema of each channel and the QoS YAML
+//! rosbag2 reads back.
 //!
-//! The MCAP `ros2` profile wants each schema as `ros2msg` text: the main `.msg` body followed
-//! by every dependency, each introduced by a line of 80 `=` and a `MSG: pkg/Type` line. With
-//! the full text in the file, Foxglove, `ros2 bag` and `mcap_ros2` decode our messages without
-//! any ROS installation, including our own `navifleet_msgs/msg/PolicyStep`.
+//! The definitions themselves live in [`navifleet_ros2::definitions`], the one table that the
+//! CDR structs, the MCAP schemas and rmw_zenoh's type hashes all follow; an episode's schema
+//! text is that table's `ros2msg` composition (the main body, then each dependency after a
+//! line of 80 `=` and `MSG: pkg/Type`).
 
-/// One schema: the ROS type name and the full `ros2msg` text with its dependencies.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct RosSchema {
-    /// Type name as rosbag2 writes it, e.g. `nav_msgs/msg/Odometry`.
-    pub name: &'static str,
-    /// Full `ros2msg` text.
-    pub text: String,
-}
+use navifleet_ros2::definitions::{self, COMPRESSED_IMAGE, ODOMETRY, POLICY_STEP, TWIST};
+pub use navifleet_ros2::definitions::{POLICY_STEP_MSG, RosSchema};
 
-const TIME: &str = "int32 sec\nuint32 nanosec\n";
-const HEADER: &str = "builtin_interfaces/Time stamp\nstring frame_id\n";
-const POINT: &str = "float64 x\nfloat64 y\nfloat64 z\n";
-const QUATERNION: &str = "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n";
-const POSE: &str = "Point position\nQuaternion orientation\n";
-const POSE_COV: &str = "Pose pose\nfloat64[36] covariance\n";
-const VECTOR3: &str = "float64 x\nfloat64 y\nfloat64 z\n";
-const TWIST: &str = "Vector3  linear\nVector3  angular\n";
-const TWIST_COV: &str = "Twist twist\nfloat64[36] covariance\n";
-
-const COMPRESSED_IMAGE: &str = "\
-# Compressed image; navifleet writes format \"jpeg\".
-std_msgs/Header header
-string format
-uint8[] data
-";
-
-const ODOMETRY: &str = "\
-# Pose in the odom frame (header.frame_id), twist in the child frame.
-std_msgs/Header header
-string child_frame_id
-geometry_msgs/PoseWithCovariance pose
-geometry_msgs/TwistWithCovariance twist
-";
-
-/// The `.msg` body of navifleet's own per-tick policy record.
-pub const POLICY_STEP_MSG: &str = "\
-# One control tick of a navifleet policy on a robot (or of the expert standing in for it),
-# recorded next to the camera, odometry and cmd_vel messages of the same tick.
-uint8 SOURCE_POLICY=0
-uint8 SOURCE_OPERATOR=1
-uint8 SOURCE_EXPERT=2
-
-std_msgs/Header header
-# Content id of the checkpoint that produced the waypoints (empty when none).
-string checkpoint_id
-# Predicted waypoints: len*2 values, row-major (x, y), metres, robot frame (+x forward, +y left).
-float32[] waypoints
-# Camera frame to waypoints, milliseconds.
-float32 latency_ms
-# True when an operator or expert overrode the policy on this tick.
-bool intervention
-# Who commanded the robot on this tick: one of the SOURCE_* constants.
-uint8 source
-";
-
-fn compose(main: &str, deps: &[(&str, &str)]) -> String {
-    let mut text = String::from(main);
-    for (name, body) in deps {
-        text.push_str(&"=".repeat(80));
-        text.push_str("\nMSG: ");
-        text.push_str(name);
-        text.push('\n');
-        text.push_str(body);
-    }
-    text
-}
+use crate::error::Result;
 
 /// `sensor_msgs/msg/CompressedImage`, the camera channel.
-pub fn compressed_image() -> RosSchema {
-    RosSchema {
-        name: "sensor_msgs/msg/CompressedImage",
-        text: compose(COMPRESSED_IMAGE, &[("std_msgs/Header", HEADER), ("builtin_interfaces/Time", TIME)]),
-    }
+pub fn compressed_image() -> Result<RosSchema> {
+    Ok(definitions::schema(COMPRESSED_IMAGE)?)
 }
 
 /// `nav_msgs/msg/Odometry`, the pose channel.
-pub fn odometry() -> RosSchema {
-    RosSchema {
-        name: "nav_msgs/msg/Odometry",
-        text: compose(
-            ODOMETRY,
-            &[
-                ("std_msgs/Header", HEADER),
-                ("builtin_interfaces/Time", TIME),
-                ("geometry_msgs/PoseWithCovariance", POSE_COV),
-                ("geometry_msgs/Pose", POSE),
-                ("geometry_msgs/Point", POINT),
-                ("geometry_msgs/Quaternion", QUATERNION),
-                ("geometry_msgs/TwistWithCovariance", TWIST_COV),
-                ("geometry_msgs/Twist", TWIST),
-                ("geometry_msgs/Vector3", VECTOR3),
-            ],
-        ),
-    }
+pub fn odometry() -> Result<RosSchema> {
+    Ok(definitions::schema(ODOMETRY)?)
 }
 
 /// `geometry_msgs/msg/Twist`, the velocity command channel.
-pub fn twist() -> RosSchema {
-    RosSchema { name: "geometry_msgs/msg/Twist", text: compose(TWIST, &[("geometry_msgs/Vector3", VECTOR3)]) }
+pub fn twist() -> Result<RosSchema> {
+    Ok(definitions::schema(TWIST)?)
 }
 
 /// `navifleet_msgs/msg/PolicyStep`, the policy output and intervention channel.
-pub fn policy_step() -> RosSchema {
-    RosSchema {
-        name: "navifleet_msgs/msg/PolicyStep",
-        text: compose(POLICY_STEP_MSG, &[("std_msgs/Header", HEADER), ("builtin_interfaces/Time", TIME)]),
-    }
+pub fn policy_step() -> Result<RosSchema> {
+    Ok(definitions::schema(POLICY_STEP)?)
 }
 
 /// Channel metadata key that rosbag2 reads to restore publisher QoS on playback.
@@ -140,12 +57,10 @@ mod tests {
     use super::*;
 
     #[test]
-    fn dependencies_are_separated_by_80_equals_and_msg_lines() {
-        let s = odometry();
-        let sep = format!("{}\nMSG: geometry_msgs/Pose\n", "=".repeat(80));
-        assert!(s.text.contains(&sep));
-        assert_eq!(s.text.matches("\nMSG: ").count(), 9);
-        assert!(s.text.starts_with("# Pose in the odom frame"));
+    fn every_channel_has_its_schema() {
+        for s in [compressed_image(), odometry(), twist(), policy_step()] {
+            assert!(!s.unwrap().text.is_empty());
+        }
     }
 
     #[test]

@@ -11,15 +11,15 @@ use std::path::{Path, PathBuf};
 
 use mcap::records::{MessageHeader, Metadata};
 
-use super::cdr::{
-    self, Cov36, Header, Pose, PoseWithCovariance, Quaternion, Time, Twist, TwistWithCovariance, Vector3,
-};
 use super::frame::{EpisodeStep, Odom, PolicyOutput};
 use super::meta::{EpisodeMeta, META_RECORD, Outcome, RecordingState};
 use super::schemas::{self, RosSchema};
 use super::{FRAME_BASE, FRAME_CAMERA, FRAME_ODOM, TOPIC_CAMERA, TOPIC_CMD_VEL, TOPIC_ODOM, TOPIC_POLICY};
 use crate::error::{Error, Result};
 use crate::fsutil;
+use navifleet_ros2::msgs::{
+    self as cdr, Cov36, Header, Pose, PoseWithCovariance, Quaternion, Time, Twist, TwistWithCovariance, Vector3,
+};
 
 /// How the writer trades durability against overhead.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -329,14 +329,14 @@ impl EpisodeWriter {
             return Ok(id);
         }
         let (name, schema): (&str, RosSchema) = match topic {
-            Topic::Camera => (TOPIC_CAMERA, schemas::compressed_image()),
-            Topic::Odom => (TOPIC_ODOM, schemas::odometry()),
-            Topic::Cmd => (TOPIC_CMD_VEL, schemas::twist()),
-            Topic::Policy => (TOPIC_POLICY, schemas::policy_step()),
+            Topic::Camera => (TOPIC_CAMERA, schemas::compressed_image()?),
+            Topic::Odom => (TOPIC_ODOM, schemas::odometry()?),
+            Topic::Cmd => (TOPIC_CMD_VEL, schemas::twist()?),
+            Topic::Policy => (TOPIC_POLICY, schemas::policy_step()?),
         };
         let sid = self
             .mcap
-            .add_schema(schema.name, "ros2msg", schema.text.as_bytes())
+            .add_schema(&schema.name, "ros2msg", schema.text.as_bytes())
             .map_err(|e| mcap_error(&self.partial, e))?;
         let mut md = BTreeMap::new();
         md.insert(schemas::QOS_KEY.to_string(), schemas::offered_qos_profiles().to_string());

@@ -13,13 +13,13 @@ use serde::Deserialize;
 use super::ImportedEpisode;
 use super::gnm::id_part;
 use super::resample::{self, Tick};
-use crate::episode::cdr::{self, CompressedImage, Header, Odometry, RawImage, Twist};
 use crate::episode::schemas::same_type;
 use crate::episode::{Cmd, EpisodeMeta, EpisodeStep, EpisodeWriter, Odom, Source, WriterConfig, episode_file_name};
 use crate::error::{Error, Result};
 use crate::image_io::{self, DEFAULT_JPEG_QUALITY, PixelLayout};
 use crate::limits::ReadLimits;
 use crate::mcapio::{self, Fetcher, Item, MsgLoc};
+use navifleet_ros2::msgs::{self as cdr, CompressedImage, Header, Image as RawImage, Odometry, Twist};
 
 const COMPRESSED: &str = "sensor_msgs/msg/CompressedImage";
 const RAW: &str = "sensor_msgs/msg/Image";
@@ -150,7 +150,7 @@ pub fn import_rosbag(bag: &Path, out_dir: &Path, config: &RosbagImportConfig) ->
                     return Err(bad(format!("more than {} messages", config.limits.max_messages)));
                 }
                 let Some((topic, schema)) = p.channels.get(&head.channel_id) else { return Ok(()) };
-                let msg_err = |e: Error| bad(format!("{topic}: {e}"));
+                let msg_err = |e: navifleet_ros2::Error| bad(format!("{topic}: {e}"));
                 if same_type(schema, COMPRESSED) || same_type(schema, RAW) {
                     let h: HeaderOnly = cdr::decode(data, "std_msgs/Header").map_err(msg_err)?;
                     let t = stamp(&h.header, head.log_time, config.use_header_stamps);

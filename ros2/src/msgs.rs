@@ -1,8 +1,10 @@
-//! ROS 2 message structs and their CDR encoding.
+//! ROS 2 message structs and their CDR encoding: what episode files store and what rmw_zenoh
+//! carries on the wire (the same bytes).
 //!
 //! ROS 2 payloads are plain CDR (XCDR1) behind a 4-byte encapsulation header; `cdr-encoding`
 //! does the body with serde. Field order here must follow the `.msg` text in
-//! [`super::schemas`] exactly: CDR has no field names.
+//! [`crate::definitions`] exactly: CDR has no field names (a test checks every struct against
+//! its definition, and the Python interop test decodes our bytes with `rosbags`).
 
 use byteorder::{BigEndian, LittleEndian};
 use serde::de::{self, Deserializer, SeqAccess, Visitor};
@@ -12,12 +14,14 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 
 /// Encapsulation header for little-endian plain CDR (`CDR_LE`).
-const CDR_LE: [u8; 4] = [0, 1, 0, 0];
+pub const CDR_LE: [u8; 4] = [0, 1, 0, 0];
 
-/// `builtin_interfaces/Time`.
+/// `builtin_interfaces/msg/Time`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-pub(crate) struct Time {
+pub struct Time {
+    /// Seconds since the epoch.
     pub sec: i32,
+    /// Nanoseconds within the second.
     pub nanosec: u32,
 }
 
@@ -39,49 +43,75 @@ impl Time {
     }
 }
 
-/// `std_msgs/Header`.
+/// `std_msgs/msg/Header`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-pub(crate) struct Header {
+pub struct Header {
+    /// When the data was taken.
     pub stamp: Time,
+    /// The coordinate frame the data is in.
     pub frame_id: String,
+}
+
+/// `std_msgs/msg/Bool`: the e-stop topic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct Bool {
+    /// The value.
+    pub data: bool,
 }
 
 /// `sensor_msgs/msg/CompressedImage`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub(crate) struct CompressedImage {
+pub struct CompressedImage {
+    /// Camera frame and capture time.
     pub header: Header,
+    /// `jpeg`, `png`, or image_transport's `rgb8; jpeg compressed bgr8` form.
     pub format: String,
+    /// The encoded image.
     #[serde(with = "serde_bytes")]
     pub data: Vec<u8>,
 }
 
-/// `sensor_msgs/msg/Image` (read only, for bag import).
+/// `sensor_msgs/msg/Image`: an uncompressed image.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub(crate) struct RawImage {
+pub struct Image {
+    /// Camera frame and capture time.
     pub header: Header,
+    /// Rows.
     pub height: u32,
+    /// Columns.
     pub width: u32,
+    /// Pixel layout, e.g. `rgb8`, `bgr8`, `mono8`.
     pub encoding: String,
+    /// 1 when multi-byte pixel values are big-endian.
     pub is_bigendian: u8,
+    /// Bytes per row (at least `width` × bytes per pixel; rows may be padded).
     pub step: u32,
+    /// `step × height` bytes.
     #[serde(with = "serde_bytes")]
     pub data: Vec<u8>,
 }
 
-/// `geometry_msgs/Vector3` and `geometry_msgs/Point` (same layout).
+/// `geometry_msgs/msg/Vector3` and `geometry_msgs/msg/Point` (same layout).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-pub(crate) struct Vector3 {
+pub struct Vector3 {
+    /// x.
     pub x: f64,
+    /// y.
     pub y: f64,
+    /// z.
     pub z: f64,
 }
 
-/// `geometry_msgs/Quaternion`.
+/// `geometry_msgs/msg/Quaternion`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub(crate) struct Quaternion {
+pub struct Quaternion {
+    /// x.
     pub x: f64,
+    /// y.
     pub y: f64,
+    /// z.
     pub z: f64,
+    /// w.
     pub w: f64,
 }
 
@@ -100,16 +130,21 @@ impl Quaternion {
     }
 }
 
-/// `geometry_msgs/Pose`.
+/// `geometry_msgs/msg/Pose`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub(crate) struct Pose {
+pub struct Pose {
+    /// Position.
     pub position: Vector3,
+    /// Orientation.
     pub orientation: Quaternion,
 }
 
 /// `float64[36]`: a fixed array has no length prefix in CDR, and serde stops at 32 elements.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Cov36(pub [f64; 36]);
+pub struct Cov36(
+    /// Row-major 6×6 covariance.
+    pub [f64; 36],
+);
 
 impl Serialize for Cov36 {
     fn serialize<S: Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
@@ -141,49 +176,65 @@ impl<'de> Deserialize<'de> for Cov36 {
     }
 }
 
-/// `geometry_msgs/PoseWithCovariance`.
+/// `geometry_msgs/msg/PoseWithCovariance`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub(crate) struct PoseWithCovariance {
+pub struct PoseWithCovariance {
+    /// The pose.
     pub pose: Pose,
+    /// Its covariance (x, y, z, rotation about x, y, z).
     pub covariance: Cov36,
 }
 
 /// `geometry_msgs/msg/Twist`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-pub(crate) struct Twist {
+pub struct Twist {
+    /// Linear velocity, m/s.
     pub linear: Vector3,
+    /// Angular velocity, rad/s.
     pub angular: Vector3,
 }
 
-/// `geometry_msgs/TwistWithCovariance`.
+/// `geometry_msgs/msg/TwistWithCovariance`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub(crate) struct TwistWithCovariance {
+pub struct TwistWithCovariance {
+    /// The twist.
     pub twist: Twist,
+    /// Its covariance.
     pub covariance: Cov36,
 }
 
 /// `nav_msgs/msg/Odometry`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub(crate) struct Odometry {
+pub struct Odometry {
+    /// The pose's frame (`odom`) and time.
     pub header: Header,
+    /// The twist's frame (`base_link`).
     pub child_frame_id: String,
+    /// Pose in the header's frame.
     pub pose: PoseWithCovariance,
+    /// Twist in the child frame.
     pub twist: TwistWithCovariance,
 }
 
 /// `navifleet_msgs/msg/PolicyStep` (constants are not serialised).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub(crate) struct PolicyStepMsg {
+pub struct PolicyStepMsg {
+    /// Tick time, frame `base_link`.
     pub header: Header,
+    /// Content id of the checkpoint (empty when none).
     pub checkpoint_id: String,
+    /// Predicted waypoints, `len × 2` values, metres, robot frame.
     pub waypoints: Vec<f32>,
+    /// Camera frame to waypoints, milliseconds.
     pub latency_ms: f32,
+    /// An operator or expert overrode the policy on this tick.
     pub intervention: bool,
+    /// Who commanded the robot (the `SOURCE_*` constants).
     pub source: u8,
 }
 
 /// Serialises `msg` as ROS 2 does on the wire: `CDR_LE` header, then the body.
-pub(crate) fn encode<T: Serialize>(msg: &T, type_name: &'static str) -> Result<Vec<u8>> {
+pub fn encode<T: Serialize>(msg: &T, type_name: &'static str) -> Result<Vec<u8>> {
     let body =
         cdr_encoding::to_vec::<T, LittleEndian>(msg).map_err(|e| Error::Cdr { type_name, reason: e.to_string() })?;
     let mut out = Vec::with_capacity(body.len() + 4);
@@ -196,7 +247,7 @@ pub(crate) fn encode<T: Serialize>(msg: &T, type_name: &'static str) -> Result<V
 ///
 /// Only plain CDR (what rosbag2 records from every RMW in use) is accepted; XCDR2 headers
 /// give a typed error instead of garbage values.
-pub(crate) fn decode<'de, T: Deserialize<'de>>(bytes: &'de [u8], type_name: &'static str) -> Result<T> {
+pub fn decode<'de, T: Deserialize<'de>>(bytes: &'de [u8], type_name: &'static str) -> Result<T> {
     let err = |reason: String| Error::Cdr { type_name, reason };
     if bytes.len() < 4 {
         return Err(err(format!("payload of {} bytes has no encapsulation header", bytes.len())));
