@@ -516,3 +516,39 @@ impl Drop for Ros2Environment {
         self.shared.publish(zero);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_names_and_limits_are_refused_with_the_field() {
+        Ros2EnvConfig::default().validate().unwrap();
+        type Change = fn(&mut Ros2EnvConfig);
+        let cases: [(Change, &str); 8] = [
+            (|c| c.namespace = "robot1".into(), "namespace"),
+            (|c| c.node_name = "navifleet-agent".into(), "node_name"),
+            (|c| c.camera_topic = "camera//image".into(), "camera_topic"),
+            (|c| c.cmd_vel_topic = "1cmd".into(), "cmd_vel_topic"),
+            (|c| c.teleop_topic = "{node}/teleop".into(), "teleop_topic"),
+            (|c| c.max_v = f64::NAN, "max_v"),
+            (|c| c.max_accel_w = 0.0, "max_accel_w"),
+            (|c| c.domain_id = 300, "domain_id"),
+        ];
+        for (change, field) in cases {
+            let mut c = Ros2EnvConfig::default();
+            change(&mut c);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(&format!("environment.ros2.{field}")), "{field}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_missing_map_is_a_config_error_before_any_network() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg =
+            Ros2EnvConfig { topomap: dir.path().join("nope"), router: "tcp/127.0.0.1:1".into(), ..Default::default() };
+        let e = Ros2Environment::new(&cfg, 4.0).err().unwrap().to_string();
+        assert!(e.contains("nope"), "{e}");
+    }
+}
