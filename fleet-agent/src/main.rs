@@ -4,6 +4,7 @@
 //! |---|---|
 //! | `run` | drives the robot (the built-in simulator) with the rollout controller's checkpoint, records and uploads episodes, until SIGINT/SIGTERM or `--episodes N` |
 //! | `config` | prints the effective configuration (defaults < `--config` file < flags / env) and exits |
+//! | `topomap record` | saves a route's topological map (`0.png … N.png`) from a ROS 2 robot's camera while it is driven |
 //!
 //! This file parses, sets up logging and the resources (session, spool, uploader, environment)
 //! and calls `navifleet_agent::agent::run`; the behaviour lives in the library. Logs go to
@@ -12,6 +13,8 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -20,6 +23,7 @@ use navifleet_agent::agent::{AgentParts, run};
 use navifleet_agent::config::{AgentConfig, EnvironmentKind};
 use navifleet_agent::environment::Environment;
 use navifleet_agent::ros2env::Ros2Environment;
+use navifleet_agent::ros2env::record::RecordSettings;
 use navifleet_agent::simenv::SimEnvironment;
 use navifleet_agent::spool::Spool;
 use navifleet_agent::upload::Uploader;
@@ -44,6 +48,39 @@ enum Command {
     Run(Box<AgentArgs>),
     /// Print the effective configuration as TOML and exit.
     Config(Box<AgentArgs>),
+    /// Topological maps for `environment.kind = "ros2"`.
+    #[command(subcommand)]
+    Topomap(TopomapCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum TopomapCommand {
+    /// Record a route's map from the robot's camera while it is driven (joystick, teleop): one
+    /// node every `--every-m` metres or `--every-s` seconds, until SIGINT/SIGTERM.
+    Record(Box<RecordArgs>),
+}
+
+/// Flags of `topomap record` (plus those of `run`, for the robot's `[environment.ros2]`).
+#[derive(Debug, Clone, clap::Args)]
+struct RecordArgs {
+    /// The map folder to create (it must not hold a map yet).
+    #[arg(long)]
+    out: PathBuf,
+    /// A node every this many metres driven (0: off).
+    #[arg(long, default_value_t = 1.0)]
+    every_m: f64,
+    /// A node every this many seconds (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    every_s: f64,
+    /// Stop after this many nodes.
+    #[arg(long, default_value_t = 1000)]
+    max_nodes: usize,
+    /// Stop after this many seconds (default: at SIGINT/SIGTERM).
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// The agent's configuration and flags.
+    #[command(flatten)]
+    agent: AgentArgs,
 }
 
 /// Flags of `run` / `config`; each overrides the matching `agent.toml` field.
@@ -85,6 +122,21 @@ struct AgentArgs {
     /// Simulate the HG-DAgger operator (`environment.sim.operator.enabled`).
     #[arg(long, env = "NAVIFLEET_AGENT_OPERATOR")]
     operator: Option<bool>,
+    /// The environment (`environment.kind`): `sim` or `ros2`.
+    #[arg(long, env = "NAVIFLEET_AGENT_ENVIRONMENT")]
+    environment: Option<String>,
+    /// The robot's rmw_zenoh router (`environment.ros2.router`).
+    #[arg(long, env = "NAVIFLEET_AGENT_ROS_ROUTER")]
+    ros_router: Option<String>,
+    /// ROS domain id (`environment.ros2.domain_id`); ROS_DOMAIN_ID is read too.
+    #[arg(long, env = "ROS_DOMAIN_ID")]
+    ros_domain_id: Option<u32>,
+    /// The node's namespace (`environment.ros2.namespace`).
+    #[arg(long, env = "NAVIFLEET_AGENT_ROS_NAMESPACE")]
+    ros_namespace: Option<String>,
+    /// The route's topological map folder (`environment.ros2.topomap`).
+    #[arg(long, env = "NAVIFLEET_AGENT_TOPOMAP")]
+    topomap: Option<PathBuf>,
     /// Do not record episodes (`recording.enabled = false`).
     #[arg(long, env = "NAVIFLEET_AGENT_NO_RECORD")]
     no_record: bool,
@@ -141,6 +193,24 @@ fn resolve(args: &AgentArgs) -> Result<AgentConfig> {
     if args.no_record {
         cfg.recording.enabled = false;
     }
+    if let Some(e) = &args.environment {
+        cfg.environment.kind = match e.as_str() {
+            "sim" => EnvironmentKind::Sim,
+            "ros2" => EnvironmentKind::Ros2,
+            other => anyhow::bail!("--environment {other:?}: expected sim or ros2"),
+        };
+    }
+    let ros = &mut cfg.environment.ros2;
+    if let Some(r) = &args.ros_router {
+        ros.router = r.clone();
+    }
+    if let Some(d) = args.ros_domain_id {
+        ros.domain_id = d;
+    }
+    if let Some(n) = &args.ros_namespace {
+        ros.namespace = n.clone();
+    }
+    set(&mut ros.topomap, &args.topomap);
     let base = cfg.network.clone().unwrap_or_else(|| navifleet_protocol::NetworkConfig::for_role(Role::Member));
     cfg.network = Some(args.net.apply(base));
     cfg.validate()?;
@@ -268,6 +338,31 @@ fn run_agent(args: &AgentArgs) -> Result<String> {
     })
 }
 
+/// `topomap record`: records until SIGINT/SIGTERM, `--duration-s` or `--max-nodes`.
+fn record_topomap(args: &RecordArgs) -> Result<String> {
+    // The map is for a ROS 2 robot: `[environment.ros2]` applies whatever `kind` says.
+    let mut agent = args.agent.clone();
+    agent.environment = Some("ros2".into());
+    let cfg = resolve(&agent)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    std::thread::Builder::new().name("signals".into()).spawn(move || {
+        if let Ok(rt) = tokio::runtime::Builder::new_current_thread().enable_all().build() {
+            rt.block_on(signals(false));
+            flag.store(true, Ordering::Relaxed);
+        }
+    })?;
+    let duration = match args.duration_s {
+        Some(s) if !(s.is_finite() && s > 0.0) => anyhow::bail!("--duration-s must be > 0"),
+        Some(s) => Some(Duration::from_secs_f64(s)),
+        None => None,
+    };
+    let settings = RecordSettings { every_m: args.every_m, every_s: args.every_s, max_nodes: args.max_nodes, duration };
+    let nodes = navifleet_agent::ros2env::record::record_topomap(&cfg.environment.ros2, &args.out, &settings, &stop)
+        .context("recording the topological map")?;
+    Ok(format!("{nodes} nodes saved in {}", args.out.display()))
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     if let Err(e) = init_logging(cli.log_level.as_deref()) {
@@ -277,6 +372,7 @@ fn main() -> ExitCode {
     let out = match &cli.command {
         Command::Run(args) => run_agent(args),
         Command::Config(args) => resolve(args).and_then(|c| toml::to_string(&c).context("printing the config")),
+        Command::Topomap(TopomapCommand::Record(args)) => record_topomap(args),
     };
     match out {
         Ok(text) => {
@@ -298,6 +394,7 @@ mod tests {
         let cli = Cli::try_parse_from(["navifleet-agent", "config"].iter().chain(args)).unwrap();
         match cli.command {
             Command::Config(a) | Command::Run(a) => *a,
+            Command::Topomap(TopomapCommand::Record(a)) => a.agent,
         }
     }
 
@@ -334,6 +431,31 @@ mod tests {
         assert_eq!(cfg.network.unwrap().connect, ["tcp/10.0.0.1:7447"]);
         let defaults = resolve(&parse(&[])).unwrap();
         assert_eq!(AgentConfig { network: None, ..defaults }, AgentConfig::default());
+    }
+
+    #[test]
+    fn ros2_flags_select_and_configure_the_robot() {
+        let cfg = resolve(&parse(&[
+            "--environment",
+            "ros2",
+            "--ros-router",
+            "tcp/192.168.1.20:7447",
+            "--ros-domain-id",
+            "7",
+            "--ros-namespace",
+            "/robot1",
+            "--topomap",
+            "/maps/hall",
+        ]))
+        .unwrap();
+        let r = &cfg.environment.ros2;
+        assert_eq!(cfg.environment.kind, EnvironmentKind::Ros2);
+        assert_eq!((r.router.as_str(), r.domain_id, r.namespace.as_str()), ("tcp/192.168.1.20:7447", 7, "/robot1"));
+        assert_eq!(r.topomap, PathBuf::from("/maps/hall"));
+        let e = resolve(&parse(&["--environment", "gazebo"])).unwrap_err();
+        assert!(one_line(&e).contains("expected sim or ros2"), "{}", one_line(&e));
+        let e = resolve(&parse(&["--environment", "ros2", "--ros-namespace", "robot1"])).unwrap_err();
+        assert!(one_line(&e).contains("environment.ros2.namespace"), "{}", one_line(&e));
     }
 
     #[test]

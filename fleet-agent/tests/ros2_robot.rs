@@ -322,3 +322,44 @@ async fn a_raw_bgr8_camera_drives_the_agent() {
     assert!(report["cmd_vel_samples"].as_u64().unwrap() >= 12, "{report:#}");
     assert!(seen.lock().unwrap().iter().all(|s| s.applied.source == ControlSource::Policy));
 }
+
+/// `navifleet-agent topomap record` saves a map from the robot's camera that `load` (and so
+/// the agent) accepts: nodes every 0.4 s here, the emulated robot standing still.
+#[test]
+fn topomap_record_saves_a_map_the_agent_loads() {
+    if !python_ready("topomap_record_saves_a_map_the_agent_loads") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let base = Robot::start(dir.path(), &endpoint, "rgb8", &[]);
+    let out = dir.path().join("maps").join("hall");
+    let config = dir.path().join("agent.toml");
+    std::fs::write(&config, "[environment.ros2]\ncamera_topic = \"camera/image_raw\"\ncamera_message = \"raw\"\n")
+        .unwrap();
+    let run = |out: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_navifleet-agent"))
+            .args(["topomap", "record", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(out)
+            .args(["--every-m", "0", "--every-s", "0.4", "--duration-s", "3", "--ros-router", &endpoint])
+            .args(["--ros-namespace", "/robot1", "--ros-domain-id", "0"])
+            .env("NAVIFLEET_AGENT_ENVIRONMENT", "sim")
+            .output()
+            .unwrap()
+    };
+    let done = run(&out);
+    let stdout = String::from_utf8_lossy(&done.stdout);
+    assert!(done.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&done.stderr));
+    let map = navifleet_agent::ros2env::topomap::load(&out, 1 << 20).unwrap();
+    assert!((4..=9).contains(&map.nodes.len()), "{} nodes: {stdout}", map.nodes.len());
+    assert_eq!((map.width, map.height), (160, 120));
+    assert!(stdout.contains(&format!("{} nodes saved", map.nodes.len())), "{stdout}");
+    assert!(std::fs::read_dir(&out).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().ends_with(".partial")));
+    // An existing map is never overwritten.
+    let again = run(&out);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("already holds a map"));
+    drop(base);
+}

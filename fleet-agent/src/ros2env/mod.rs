@@ -22,6 +22,7 @@
 //! the e-stop is released. The episode is recorded like a simulated one (camera, odometry,
 //! cmd_vel, policy output), so ingest and fine-tuning take it as they are.
 
+pub mod record;
 pub mod safety;
 pub mod sensors;
 pub mod topomap;
