@@ -26,7 +26,7 @@
 //! wire.rs             (feature `wire`) Sample::into_wire: the data plane's wire layout
 //! dataset.rs          Dataset: len(), get(index, epoch), fork() per thread
 //! import/             outside data in: GNM folders (gnm.rs, pickle.rs, numpy.rs), ROS 2 bags
-//!                     (rosbag.rs, resample.rs)
+//!                     (rosbag/, resample.rs)
 //! ```
 //!
 //! Typical use: the fleet agent records with [`EpisodeWriter`] (and runs [`recover`] on a

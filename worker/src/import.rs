@@ -21,7 +21,8 @@ use crate::progress;
 pub enum ImportCommand {
     /// A GNM-layout dataset folder (`<traj>/N.jpg` + `<traj>/traj_data.pkl`).
     Gnm(GnmArgs),
-    /// A ROS 2 bag (MCAP) with a camera and an odometry topic; one episode per gap-free segment.
+    /// A ROS 2 bag (an MCAP file, a sqlite3 `.db3` file or a rosbag2 bag folder) with a camera
+    /// and an odometry topic; one episode per gap-free segment.
     Rosbag(RosbagArgs),
 }
 
@@ -53,8 +54,10 @@ pub struct GnmArgs {
 /// Flags of `import rosbag`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RosbagArgs {
-    /// The bag (a ROS 2 MCAP file).
-    #[arg(long, value_name = "FILE.mcap", env = "NAVIFLEET_ROSBAG_BAG")]
+    /// The bag: a ROS 2 MCAP file, a sqlite3 `.db3` file (the Humble default storage), or a
+    /// rosbag2 bag folder (`metadata.yaml` and the `mcap` or `sqlite3` files it lists; a bag
+    /// split into several files is imported as one).
+    #[arg(long, value_name = "BAG", env = "NAVIFLEET_ROSBAG_BAG")]
     pub bag: PathBuf,
     /// Output folder for the episodes (created if missing).
     #[arg(long, value_name = "DIR", env = "NAVIFLEET_ROSBAG_OUT")]
@@ -214,8 +217,8 @@ fn rosbag(a: &RosbagArgs) -> Result<Vec<ImportedEpisode>> {
         ..RosbagImportConfig::new(a.spacing)
     };
     config.validate().context("invalid import settings (check --spacing and --rate)")?;
-    if !a.bag.is_file() {
-        bail!("bag {} does not exist or is not a file", a.bag.display());
+    if !(a.bag.is_file() || a.bag.is_dir()) {
+        bail!("bag {} does not exist (give a .mcap or .db3 file or a rosbag2 bag folder)", a.bag.display());
     }
     create_out(&a.out)?;
     let spinner = progress::spinner(&format!("importing {}", a.bag.display()));

@@ -1,15 +1,31 @@
-//! Import of ROS 2 bags (MCAP storage) with a camera and an odometry topic.
+//! Import of ROS 2 bags with a camera and an odometry topic: a single MCAP file, a single
+//! sqlite3 `.db3` file, or a rosbag2 bag folder (`metadata.yaml` + `mcap` or `sqlite3` storage
+//! files, possibly split into several).
 //!
 //! Pass 1 scans the bag once, decoding odometry and commands and remembering where each image
 //! is; the streams are then resampled to the control rate ([`super::resample`]); pass 2
 //! fetches only the images the ticks use, converts raw images to JPEG, and writes one
-//! episode per gap-free segment.
+//! episode per gap-free segment. The storages are behind one message stream ([`source`]):
+//!
+//! ```text
+//! mod.rs      config, the two passes, image conversion (storage-independent)
+//! source.rs   Bag (file, .db3 or folder) -> messages (topic, type, log time, data, Loc); fetch by Loc
+//! mcap.rs     MCAP storage: crate::mcapio's bounded scan and Fetcher
+//! sqlite.rs   sqlite3 storage: read-only rusqlite, sizes checked in SQL before blobs are read
+//! bagdir.rs   metadata.yaml: storage identifier, storage files (kept inside the folder)
+//! ```
+
+mod bagdir;
+mod mcap;
+mod source;
+mod sqlite;
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use serde::Deserialize;
 
+use self::source::{Bag, Loc};
 use super::ImportedEpisode;
 use super::gnm::id_part;
 use super::resample::{self, Tick};
@@ -18,7 +34,6 @@ use crate::episode::{Cmd, EpisodeMeta, EpisodeStep, EpisodeWriter, Odom, Source,
 use crate::error::{Error, Result};
 use crate::image_io::{self, DEFAULT_JPEG_QUALITY, PixelLayout};
 use crate::limits::ReadLimits;
-use crate::mcapio::{self, Fetcher, Item, MsgLoc};
 use navifleet_ros2::msgs::{self as cdr, CompressedImage, Header, Image as RawImage, Odometry, Twist};
 
 const COMPRESSED: &str = "sensor_msgs/msg/CompressedImage";
@@ -107,15 +122,29 @@ struct HeaderOnly {
     header: Header,
 }
 
+/// An image found by pass 1: its time, where it is, and whether it is a raw `Image`.
+struct Img {
+    t: u64,
+    loc: Loc,
+    raw: bool,
+}
+
+/// Pass 1's streams, by topic.
 #[derive(Default)]
 struct Pass1 {
-    schemas: HashMap<u16, String>,
-    /// channel id -> (topic, schema name)
-    channels: HashMap<u16, (String, String)>,
-    images: HashMap<u16, Vec<(u64, MsgLoc)>>,
-    odom: HashMap<u16, Vec<(u64, Odom)>>,
-    cmds: HashMap<u16, Vec<(u64, Cmd)>>,
-    messages: u64,
+    images: HashMap<String, Vec<Img>>,
+    odom: HashMap<String, Vec<(u64, Odom)>>,
+    cmds: HashMap<String, Vec<(u64, Cmd)>>,
+}
+
+/// Appends to `topic`'s stream (allocating the topic's name only for its first message).
+fn push<T>(map: &mut HashMap<String, Vec<T>>, topic: &str, value: T) {
+    match map.get_mut(topic) {
+        Some(v) => v.push(value),
+        None => {
+            map.insert(topic.to_owned(), vec![value]);
+        }
+    }
 }
 
 fn stamp(h: &Header, log_time: u64, use_header: bool) -> u64 {
@@ -125,127 +154,111 @@ fn stamp(h: &Header, log_time: u64, use_header: bool) -> u64 {
     }
 }
 
+/// The types pass 1 reads; other topics are skipped by the storages.
+fn wanted(type_name: &str) -> bool {
+    [COMPRESSED, RAW, ODOMETRY, TWIST].iter().any(|w| same_type(type_name, w))
+}
+
+/// The topic to use among `streams`: the one asked for, else `default` when present, else the
+/// only one.
+fn pick<T>(
+    streams: &HashMap<String, Vec<T>>,
+    asked: &Option<String>,
+    what: &str,
+    default: Option<&str>,
+) -> std::result::Result<Option<String>, String> {
+    match (asked, default) {
+        (Some(name), _) if streams.contains_key(name) => Ok(Some(name.clone())),
+        (Some(name), _) => Err(format!("no {what} messages on topic {name}")),
+        (None, Some(d)) => Ok(streams.contains_key(d).then(|| d.to_string())),
+        (None, None) => {
+            let mut topics: Vec<&String> = streams.keys().collect();
+            topics.sort();
+            match topics.as_slice() {
+                [one] => Ok(Some((*one).clone())),
+                [] => Err(format!("no {what} topic in the bag")),
+                many => Err(format!("several {what} topics {many:?}: choose one in the config")),
+            }
+        }
+    }
+}
+
 /// Imports `bag` into episodes in `out_dir`, one per gap-free segment.
+///
+/// `bag` is a ROS 2 MCAP file, a sqlite3 `.db3` file, or a rosbag2 bag folder
+/// (`metadata.yaml` and the `mcap` or `sqlite3` storage files it lists; several files are one
+/// bag).
 pub fn import_rosbag(bag: &Path, out_dir: &Path, config: &RosbagImportConfig) -> Result<Vec<ImportedEpisode>> {
     config.validate()?;
     let bad = |reason: String| Error::Import { path: bag.to_path_buf(), reason };
+    let source = Bag::open(bag, &config.limits)?;
     let mut p = Pass1::default();
-    let end = mcapio::scan(bag, &config.limits, |item| {
-        match item {
-            Item::Schema(s) => {
-                p.schemas.insert(s.id, s.name.clone());
+    source.scan(&wanted, |m| {
+        let msg_err = |e: navifleet_ros2::Error| bad(format!("{}: {e}", m.topic));
+        let raw = same_type(m.type_name, RAW);
+        if raw || same_type(m.type_name, COMPRESSED) {
+            let h: HeaderOnly = cdr::decode(m.data, "std_msgs/Header").map_err(msg_err)?;
+            let t = stamp(&h.header, m.log_time, config.use_header_stamps);
+            push(&mut p.images, m.topic, Img { t, loc: m.loc, raw });
+        } else if same_type(m.type_name, ODOMETRY) {
+            let o: Odometry = cdr::decode(m.data, "nav_msgs/msg/Odometry").map_err(msg_err)?;
+            let t = stamp(&o.header, m.log_time, config.use_header_stamps);
+            let pose = &o.pose.pose;
+            let odom = Odom {
+                x: pose.position.x,
+                y: pose.position.y,
+                yaw: pose.orientation.yaw(),
+                linear_x: o.twist.twist.linear.x,
+                angular_z: o.twist.twist.angular.z,
+            };
+            if [odom.x, odom.y, odom.yaw].iter().all(|v| v.is_finite()) {
+                push(&mut p.odom, m.topic, (t, odom));
             }
-            Item::Channel(c) => {
-                if p.channels.len() >= config.limits.max_channels {
-                    return Err(bad("too many channels".into()));
-                }
-                let schema = p.schemas.get(&c.schema_id).cloned().unwrap_or_default();
-                if c.message_encoding == "cdr" {
-                    p.channels.insert(c.id, (c.topic.clone(), schema));
-                }
-            }
-            Item::Message { loc, head, data } => {
-                p.messages += 1;
-                if p.messages > config.limits.max_messages {
-                    return Err(bad(format!("more than {} messages", config.limits.max_messages)));
-                }
-                let Some((topic, schema)) = p.channels.get(&head.channel_id) else { return Ok(()) };
-                let msg_err = |e: navifleet_ros2::Error| bad(format!("{topic}: {e}"));
-                if same_type(schema, COMPRESSED) || same_type(schema, RAW) {
-                    let h: HeaderOnly = cdr::decode(data, "std_msgs/Header").map_err(msg_err)?;
-                    let t = stamp(&h.header, head.log_time, config.use_header_stamps);
-                    p.images.entry(head.channel_id).or_default().push((t, loc));
-                } else if same_type(schema, ODOMETRY) {
-                    let o: Odometry = cdr::decode(data, "nav_msgs/msg/Odometry").map_err(msg_err)?;
-                    let t = stamp(&o.header, head.log_time, config.use_header_stamps);
-                    let pose = &o.pose.pose;
-                    let odom = Odom {
-                        x: pose.position.x,
-                        y: pose.position.y,
-                        yaw: pose.orientation.yaw(),
-                        linear_x: o.twist.twist.linear.x,
-                        angular_z: o.twist.twist.angular.z,
-                    };
-                    if [odom.x, odom.y, odom.yaw].iter().all(|v| v.is_finite()) {
-                        p.odom.entry(head.channel_id).or_default().push((t, odom));
-                    }
-                } else if same_type(schema, TWIST) {
-                    let tw: Twist = cdr::decode(data, "geometry_msgs/msg/Twist").map_err(msg_err)?;
-                    p.cmds
-                        .entry(head.channel_id)
-                        .or_default()
-                        .push((head.log_time, Cmd { linear_x: tw.linear.x, angular_z: tw.angular.z }));
-                }
-            }
-            _ => {}
+        } else if same_type(m.type_name, TWIST) {
+            let tw: Twist = cdr::decode(m.data, "geometry_msgs/msg/Twist").map_err(msg_err)?;
+            push(&mut p.cmds, m.topic, (m.log_time, Cmd { linear_x: tw.linear.x, angular_z: tw.angular.z }));
         }
         Ok(())
     })?;
-    // A bag cut off mid-recording is still worth importing up to its last complete chunk;
-    // corruption elsewhere is not silently skipped.
-    if let Some(stop) = &end.stop
-        && !matches!(stop.kind, mcapio::scan::StopKind::Truncated)
-    {
-        end.require_complete(bag)?;
-    }
-    let pick = |map_keys: Vec<u16>,
-                wanted: &Option<String>,
-                what: &str,
-                default: Option<&str>|
-     -> Result<Option<u16>> {
-        let named = |name: &str| map_keys.iter().copied().find(|id| p.channels.get(id).is_some_and(|(t, _)| t == name));
-        match (wanted, default) {
-            (Some(name), _) => named(name).map(Some).ok_or_else(|| bad(format!("no {what} messages on topic {name}"))),
-            (None, Some(d)) => Ok(named(d)),
-            (None, None) => match map_keys.as_slice() {
-                [one] => Ok(Some(*one)),
-                [] => Err(bad(format!("no {what} topic in the bag"))),
-                many => {
-                    let mut topics: Vec<&str> =
-                        many.iter().filter_map(|id| p.channels.get(id).map(|c| c.0.as_str())).collect();
-                    topics.sort();
-                    Err(bad(format!("several {what} topics {topics:?}: choose one in the config")))
-                }
-            },
-        }
-    };
-    let cam = pick(p.images.keys().copied().collect(), &config.camera_topic, "image", None)?
+    let cam = pick(&p.images, &config.camera_topic, "image", None)
+        .map_err(bad)?
         .ok_or_else(|| bad("no image topic".into()))?;
-    let odo = pick(p.odom.keys().copied().collect(), &config.odom_topic, "odometry", None)?
+    let odo = pick(&p.odom, &config.odom_topic, "odometry", None)
+        .map_err(bad)?
         .ok_or_else(|| bad("no odometry topic".into()))?;
-    let cmd = pick(p.cmds.keys().copied().collect(), &config.cmd_topic, "command", Some("/cmd_vel"))?;
-    let cam_schema = p.channels.get(&cam).map(|c| c.1.clone()).unwrap_or_default();
+    let cmd = pick(&p.cmds, &config.cmd_topic, "command", Some("/cmd_vel")).map_err(bad)?;
     let mut images = p.images.remove(&cam).unwrap_or_default();
     let mut odom = p.odom.remove(&odo).unwrap_or_default();
     let mut cmds = cmd.and_then(|c| p.cmds.remove(&c)).unwrap_or_default();
-    images.sort_by_key(|(t, _)| *t);
-    images.dedup_by_key(|(t, _)| *t);
+    images.sort_by_key(|i| i.t);
+    images.dedup_by_key(|i| i.t);
     odom.sort_by_key(|(t, _)| *t);
     odom.dedup_by_key(|(t, _)| *t);
     cmds.sort_by_key(|(t, _)| *t);
-    let times: Vec<u64> = images.iter().map(|(t, _)| *t).collect();
+    let times: Vec<u64> = images.iter().map(|i| i.t).collect();
     let max_gap = (config.max_gap_s * 1e9) as u64;
     let segments = resample::resample(&times, &odom, &cmds, config.control_rate_hz, max_gap, config.limits.max_frames);
-    let stem = bag.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-    let prefix = config.episode_prefix.clone().unwrap_or_else(|| format!("rosbag/{}", id_part(&stem)));
-    let mut fetch = Fetcher::new(bag, &config.limits);
+    let prefix = config.episode_prefix.clone().unwrap_or_else(|| format!("rosbag/{}", id_part(&source.name())));
+    let mut fetch = source.fetcher();
     let mut out = Vec::new();
-    let raw = same_type(&cam_schema, RAW);
     for (k, seg) in segments.iter().filter(|s| s.len() >= config.min_frames).enumerate() {
         let id = format!("{prefix}/seg{k:03}");
         let mut meta =
             EpisodeMeta::new(&id, Source::RosbagImport, config.metric_waypoint_spacing, config.control_rate_hz);
         meta.robot_id = config.robot_id.clone();
         meta.extra.insert("rosbag.file".into(), bag.display().to_string());
-        meta.extra.insert("rosbag.camera_topic".into(), p.channels.get(&cam).map(|c| c.0.clone()).unwrap_or_default());
-        meta.extra.insert("rosbag.odom_topic".into(), p.channels.get(&odo).map(|c| c.0.clone()).unwrap_or_default());
+        meta.extra.insert("rosbag.camera_topic".into(), cam.clone());
+        meta.extra.insert("rosbag.odom_topic".into(), odo.clone());
         let path = out_dir.join(episode_file_name(&id));
         let mut w = EpisodeWriter::create(&path, meta, config.writer.clone())?;
         let mut last: Option<(usize, Vec<u8>)> = None;
         for tick in seg {
             let jpeg = match &last {
                 Some((i, j)) if *i == tick.image => j.clone(),
-                _ => to_jpeg(fetch.fetch(images[tick.image].1)?, raw, config, bag, tick)?,
+                _ => {
+                    let img = &images[tick.image];
+                    to_jpeg(fetch.fetch(img.loc)?, img.raw, config, bag, tick)?
+                }
             };
             last = Some((tick.image, jpeg.clone()));
             w.add_step(&EpisodeStep { stamp_ns: tick.t, jpeg, odom: tick.odom, cmd: tick.cmd, policy: None })?;
