@@ -21,6 +21,9 @@ EXPECTED_TYPES = {
     "/odom": "nav_msgs/msg/Odometry",
     "/cmd_vel": "geometry_msgs/msg/Twist",
     "/navifleet/policy_step": "navifleet_msgs/msg/PolicyStep",
+    "/tf": "tf2_msgs/msg/TFMessage",
+    "/camera/camera_info": "sensor_msgs/msg/CameraInfo",
+    "/navifleet/waypoints": "nav_msgs/msg/Path",
 }
 
 
@@ -108,6 +111,25 @@ def main():
                 c = fr["cmd"]
                 check(c is not None, "unexpected cmd")
                 check(close(msg.linear.x, c["linear_x"]) and close(msg.angular.z, c["angular_z"]), "cmd values")
+            elif t == "/tf":
+                o = fr["odom"]
+                check(len(msg.transforms) == 1, "one transform per tick")
+                tr = msg.transforms[0]
+                check(stamp_ns(tr.header) == fr["stamp_ns"], "tf stamp")
+                check(tr.header.frame_id == "odom" and tr.child_frame_id == "base_link", "tf frames")
+                check(close(tr.transform.translation.x, o["x"]) and close(tr.transform.translation.y, o["y"]), "tf translation")
+                check(abs(math.remainder(yaw_of(tr.transform.rotation) - o["yaw"], 2 * math.pi)) < 1e-9, "tf yaw")
+            elif t == "/camera/camera_info":
+                check(stamp_ns(msg.header) == fr["stamp_ns"] and msg.header.frame_id == "camera", "camera_info header")
+                check((msg.width, msg.height) == (exp["width"], exp["height"]), f"camera_info size {msg.width}x{msg.height}")
+                check(len(msg.k) == 9 and len(msg.r) == 9 and len(msg.p) == 12, "camera_info matrices")
+            elif t == "/navifleet/waypoints":
+                p = fr["policy"]
+                check(p is not None, "unexpected waypoints")
+                check(msg.header.frame_id == "base_link", "path frame")
+                check(len(msg.poses) == len(p["waypoints"]), "path length")
+                for pose, wp in zip(msg.poses, p["waypoints"]):
+                    check(close(pose.pose.position.x, wp[0], 1e-6) and close(pose.pose.position.y, wp[1], 1e-6), "path pose")
             elif t == "/navifleet/policy_step":
                 p = fr["policy"]
                 check(p is not None, "unexpected policy step")
@@ -124,6 +146,8 @@ def main():
         check(counts["/odom"] == n, f"odom count {counts}")
         check(counts["/cmd_vel"] == sum(fr["cmd"] is not None for fr in frames), "cmd count")
         check(counts["/navifleet/policy_step"] == sum(fr["policy"] is not None for fr in frames), "policy count")
+        check(counts["/tf"] == n and counts["/camera/camera_info"] == n, f"tf/camera_info count {counts}")
+        check(counts["/navifleet/waypoints"] == counts["/navifleet/policy_step"], f"waypoints count {counts}")
     print(f"read_episode.py: OK {n} frames, {sum(counts.values())} messages decoded")
 
 

@@ -48,6 +48,13 @@ HASH_TYPES = [
     "nav_msgs/msg/Odometry",
     "sensor_msgs/msg/Image",
     "sensor_msgs/msg/CompressedImage",
+    "sensor_msgs/msg/CameraInfo",
+    "sensor_msgs/msg/RegionOfInterest",
+    "geometry_msgs/msg/Transform",
+    "geometry_msgs/msg/TransformStamped",
+    "geometry_msgs/msg/PoseStamped",
+    "tf2_msgs/msg/TFMessage",
+    "nav_msgs/msg/Path",
 ]
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"

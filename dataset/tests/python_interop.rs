@@ -35,7 +35,13 @@ fn sidecar(path: &Path, out: &Path) {
     }
     let doc = json!({
         "meta": r.meta().to_map(),
-        "topics": ["/camera/image/compressed", "/odom", "/cmd_vel", "/navifleet/policy_step"],
+        "topics": [
+            "/camera/image/compressed", "/odom", "/cmd_vel", "/navifleet/policy_step",
+            "/tf", "/camera/camera_info", "/navifleet/waypoints",
+        ],
+        // The camera's frame size, as CameraInfo must state it.
+        "width": 160,
+        "height": 120,
         "frames": frames,
     });
     std::fs::write(out, serde_json::to_vec_pretty(&doc).unwrap()).unwrap();

@@ -62,7 +62,11 @@ fn truncated_files_recover_to_whole_chunks() {
                         assert_eq!(r.len(), 32);
                         assert_eq!(o.collisions, 1);
                     }
-                    assert!(report.dropped_bytes > 0 && report.stop_reason.is_some());
+                    // A cut exactly between two records drops nothing, but the file still ends early.
+                    assert!(
+                        report.stop_reason.is_some() && report.dropped_bytes < cut as u64,
+                        "cut {cut} of {len}: {report:?}"
+                    );
                 }
             }
             // Before the metadata record nothing identifies the episode.

@@ -32,6 +32,12 @@ pub const COMPRESSED_IMAGE: &str = "sensor_msgs/msg/CompressedImage";
 pub const IMAGE: &str = "sensor_msgs/msg/Image";
 /// `navifleet_msgs/msg/PolicyStep`.
 pub const POLICY_STEP: &str = "navifleet_msgs/msg/PolicyStep";
+/// `tf2_msgs/msg/TFMessage`.
+pub const TF_MESSAGE: &str = "tf2_msgs/msg/TFMessage";
+/// `sensor_msgs/msg/CameraInfo`.
+pub const CAMERA_INFO: &str = "sensor_msgs/msg/CameraInfo";
+/// `nav_msgs/msg/Path`.
+pub const PATH: &str = "nav_msgs/msg/Path";
 
 /// The `.msg` body of navifleet's own per-tick policy record.
 pub const POLICY_STEP_MSG: &str = "\
@@ -79,6 +85,21 @@ const BODIES: &[(&str, &str)] = &[
         "# Pose in the odom frame (header.frame_id), twist in the child frame.\nstd_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist\n",
     ),
     ("navifleet_msgs/msg/PolicyStep", POLICY_STEP_MSG),
+    ("geometry_msgs/msg/Transform", "Vector3 translation\nQuaternion rotation\n"),
+    ("geometry_msgs/msg/TransformStamped", "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"),
+    ("tf2_msgs/msg/TFMessage", "geometry_msgs/TransformStamped[] transforms\n"),
+    ("geometry_msgs/msg/PoseStamped", "std_msgs/Header header\nPose pose\n"),
+    ("nav_msgs/msg/Path", "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses\n"),
+    (
+        "sensor_msgs/msg/RegionOfInterest",
+        "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n",
+    ),
+    (
+        "sensor_msgs/msg/CameraInfo",
+        "# navifleet writes an uncalibrated camera (all-zero k, p): the frame size for viewers.\n\
+         std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\n\
+         float64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nRegionOfInterest roi\n",
+    ),
 ];
 
 /// The `.msg` body of `type_name` (`pkg/msg/Type`).

@@ -233,6 +233,93 @@ pub struct PolicyStepMsg {
     pub source: u8,
 }
 
+/// `geometry_msgs/msg/Transform`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Transform {
+    /// Translation, metres.
+    pub translation: Vector3,
+    /// Rotation.
+    pub rotation: Quaternion,
+}
+
+/// `geometry_msgs/msg/TransformStamped`: `child_frame_id` expressed in `header.frame_id`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransformStamped {
+    /// Parent frame and time.
+    pub header: Header,
+    /// The child frame.
+    pub child_frame_id: String,
+    /// The child's pose in the parent.
+    pub transform: Transform,
+}
+
+/// `tf2_msgs/msg/TFMessage`, the `/tf` topic.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TfMessage {
+    /// The transforms.
+    pub transforms: Vec<TransformStamped>,
+}
+
+/// `geometry_msgs/msg/PoseStamped`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseStamped {
+    /// Frame and time.
+    pub header: Header,
+    /// The pose.
+    pub pose: Pose,
+}
+
+/// `nav_msgs/msg/Path`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Path {
+    /// Frame and time.
+    pub header: Header,
+    /// The poses, in order.
+    pub poses: Vec<PoseStamped>,
+}
+
+/// `sensor_msgs/msg/RegionOfInterest`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct RegionOfInterest {
+    /// Left edge.
+    pub x_offset: u32,
+    /// Top edge.
+    pub y_offset: u32,
+    /// Height (0: the full image).
+    pub height: u32,
+    /// Width (0: the full image).
+    pub width: u32,
+    /// Rectify the region.
+    pub do_rectify: bool,
+}
+
+/// `sensor_msgs/msg/CameraInfo`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraInfo {
+    /// Camera frame and time.
+    pub header: Header,
+    /// Image rows.
+    pub height: u32,
+    /// Image columns.
+    pub width: u32,
+    /// `plumb_bob`, …; empty when uncalibrated.
+    pub distortion_model: String,
+    /// Distortion parameters.
+    pub d: Vec<f64>,
+    /// Intrinsics, row-major 3×3 (all zero: uncalibrated).
+    pub k: [f64; 9],
+    /// Rectification, row-major 3×3.
+    pub r: [f64; 9],
+    /// Projection, row-major 3×4.
+    pub p: [f64; 12],
+    /// Horizontal binning.
+    pub binning_x: u32,
+    /// Vertical binning.
+    pub binning_y: u32,
+    /// Region of interest.
+    pub roi: RegionOfInterest,
+}
+
 /// Serialises `msg` as ROS 2 does on the wire: `CDR_LE` header, then the body.
 pub fn encode<T: Serialize>(msg: &T, type_name: &'static str) -> Result<Vec<u8>> {
     let body =

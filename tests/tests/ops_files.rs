@@ -679,7 +679,15 @@ fn block_after(doc: &str, marker: &str, fence: &str) -> String {
 fn the_episode_page_states_the_schemas_and_qos_the_writer_stores() {
     use navifleet_dataset::episode::schemas;
     let doc = std::fs::read_to_string(repo().join("docs/episodes.md")).unwrap();
-    for schema in [schemas::compressed_image(), schemas::odometry(), schemas::twist(), schemas::policy_step()] {
+    for schema in [
+        schemas::compressed_image(),
+        schemas::odometry(),
+        schemas::twist(),
+        schemas::policy_step(),
+        schemas::tf(),
+        schemas::camera_info(),
+        schemas::path(),
+    ] {
         let schema = schema.unwrap();
         let marker = format!("<!-- episode-schema: {} -->\n", schema.name);
         let stated = block_after(&doc, &marker, "```text\n");
@@ -696,8 +704,48 @@ fn the_episode_page_states_the_schemas_and_qos_the_writer_stores() {
         navifleet_dataset::episode::TOPIC_ODOM,
         navifleet_dataset::episode::TOPIC_CMD_VEL,
         navifleet_dataset::episode::TOPIC_POLICY,
+        navifleet_dataset::episode::TOPIC_TF,
+        navifleet_dataset::episode::TOPIC_CAMERA_INFO,
+        navifleet_dataset::episode::TOPIC_WAYPOINTS,
         navifleet_dataset::episode::META_RECORD,
     ] {
         assert!(doc.contains(&format!("`{topic}`")), "docs/episodes.md does not name {topic}");
     }
+}
+
+/// The Foxglove layout in docs/ is valid JSON, every panel it lays out is configured, and every
+/// topic it names is one an episode file carries.
+#[test]
+fn the_foxglove_layout_names_only_episode_topics() {
+    use navifleet_dataset::episode::*;
+    let text = std::fs::read_to_string(repo().join("docs/foxglove-layout.json")).unwrap();
+    let layout: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let topics = [TOPIC_CAMERA, TOPIC_ODOM, TOPIC_CMD_VEL, TOPIC_POLICY, TOPIC_TF, TOPIC_CAMERA_INFO, TOPIC_WAYPOINTS];
+    let configs = layout["configById"].as_object().unwrap();
+    fn panels(v: &serde_json::Value, out: &mut Vec<String>) {
+        match v {
+            serde_json::Value::String(s) => out.push(s.clone()),
+            serde_json::Value::Object(o) => {
+                for k in ["first", "second"] {
+                    if let Some(c) = o.get(k) {
+                        panels(c, out);
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    let mut laid_out = Vec::new();
+    panels(&layout["layout"], &mut laid_out);
+    assert_eq!(laid_out.len(), configs.len());
+    for p in &laid_out {
+        assert!(configs.contains_key(p), "{p} is laid out but not configured");
+    }
+    let mut named = 0;
+    for word in text.split('"').filter(|w| w.starts_with('/')) {
+        let topic = word.split('.').next().unwrap();
+        assert!(topics.contains(&topic), "the layout names {topic}, which no episode carries");
+        named += 1;
+    }
+    assert!(named >= 6, "{named} topics named");
 }

@@ -8,6 +8,12 @@
 //! | [`TOPIC_ODOM`] | `nav_msgs/msg/Odometry` | always |
 //! | [`TOPIC_CMD_VEL`] | `geometry_msgs/msg/Twist` | where known |
 //! | [`TOPIC_POLICY`] | `navifleet_msgs/msg/PolicyStep` | where a policy ran |
+//! | [`TOPIC_TF`] | `tf2_msgs/msg/TFMessage` (odom → base_link) | always |
+//! | [`TOPIC_CAMERA_INFO`] | `sensor_msgs/msg/CameraInfo` (frame size, uncalibrated) | always |
+//! | [`TOPIC_WAYPOINTS`] | `nav_msgs/msg/Path` (the policy's waypoints, base_link) | where a policy ran |
+//!
+//! The last three are for ROS tooling (Foxglove's 3D panel, RViz): readers of this format
+//! ignore topics they do not know, so files with and without them read the same.
 //!
 //! All messages of a tick share one log time (= header stamp), which is how a reader groups
 //! them into a [`Frame`]. Chunks are zstd-compressed and closed only between ticks, so a file
@@ -35,6 +41,12 @@ pub const TOPIC_ODOM: &str = "/odom";
 pub const TOPIC_CMD_VEL: &str = "/cmd_vel";
 /// Policy output and intervention topic.
 pub const TOPIC_POLICY: &str = "/navifleet/policy_step";
+/// The robot's pose as a transform (odom → base_link), for 3D viewers.
+pub const TOPIC_TF: &str = "/tf";
+/// The camera's frame size.
+pub const TOPIC_CAMERA_INFO: &str = "/camera/camera_info";
+/// The policy's waypoints as a path in the robot frame.
+pub const TOPIC_WAYPOINTS: &str = "/navifleet/waypoints";
 
 /// `header.frame_id` of camera messages.
 pub const FRAME_CAMERA: &str = "camera";

@@ -6,7 +6,9 @@
 //! text is that table's `ros2msg` composition (the main body, then each dependency after a
 //! line of 80 `=` and `MSG: pkg/Type`).
 
-use navifleet_ros2::definitions::{self, COMPRESSED_IMAGE, ODOMETRY, POLICY_STEP, TWIST};
+use navifleet_ros2::definitions::{
+    self, CAMERA_INFO, COMPRESSED_IMAGE, ODOMETRY, PATH, POLICY_STEP, TF_MESSAGE, TWIST,
+};
 pub use navifleet_ros2::definitions::{POLICY_STEP_MSG, RosSchema};
 
 use crate::error::Result;
@@ -29,6 +31,21 @@ pub fn twist() -> Result<RosSchema> {
 /// `navifleet_msgs/msg/PolicyStep`, the policy output and intervention channel.
 pub fn policy_step() -> Result<RosSchema> {
     Ok(definitions::schema(POLICY_STEP)?)
+}
+
+/// `tf2_msgs/msg/TFMessage`, the `/tf` channel.
+pub fn tf() -> Result<RosSchema> {
+    Ok(definitions::schema(TF_MESSAGE)?)
+}
+
+/// `sensor_msgs/msg/CameraInfo`, the camera's frame size.
+pub fn camera_info() -> Result<RosSchema> {
+    Ok(definitions::schema(CAMERA_INFO)?)
+}
+
+/// `nav_msgs/msg/Path`, the policy's waypoints.
+pub fn path() -> Result<RosSchema> {
+    Ok(definitions::schema(PATH)?)
 }
 
 /// Channel metadata key that rosbag2 reads to restore publisher QoS on playback.
@@ -58,7 +75,7 @@ mod tests {
 
     #[test]
     fn every_channel_has_its_schema() {
-        for s in [compressed_image(), odometry(), twist(), policy_step()] {
+        for s in [compressed_image(), odometry(), twist(), policy_step(), tf(), camera_info(), path()] {
             assert!(!s.unwrap().text.is_empty());
         }
     }

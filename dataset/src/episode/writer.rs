@@ -14,11 +14,16 @@ use mcap::records::{MessageHeader, Metadata};
 use super::frame::{EpisodeStep, Odom, PolicyOutput};
 use super::meta::{EpisodeMeta, META_RECORD, Outcome, RecordingState};
 use super::schemas::{self, RosSchema};
-use super::{FRAME_BASE, FRAME_CAMERA, FRAME_ODOM, TOPIC_CAMERA, TOPIC_CMD_VEL, TOPIC_ODOM, TOPIC_POLICY};
+use super::{
+    FRAME_BASE, FRAME_CAMERA, FRAME_ODOM, TOPIC_CAMERA, TOPIC_CAMERA_INFO, TOPIC_CMD_VEL, TOPIC_ODOM, TOPIC_POLICY,
+    TOPIC_TF, TOPIC_WAYPOINTS,
+};
 use crate::error::{Error, Result};
-use crate::fsutil;
+use crate::limits::ReadLimits;
+use crate::{fsutil, image_io};
 use navifleet_ros2::msgs::{
-    self as cdr, Cov36, Header, Pose, PoseWithCovariance, Quaternion, Time, Twist, TwistWithCovariance, Vector3,
+    self as cdr, CameraInfo, Cov36, Header, Pose, PoseStamped, PoseWithCovariance, Quaternion, RegionOfInterest,
+    TfMessage, Time, Transform, TransformStamped, Twist, TwistWithCovariance, Vector3,
 };
 
 /// How the writer trades durability against overhead.
@@ -112,7 +117,13 @@ enum Topic {
     Odom,
     Cmd,
     Policy,
+    Tf,
+    CameraInfo,
+    Waypoints,
 }
+
+/// How many [`Topic`]s there are.
+const TOPICS: usize = 7;
 
 /// Writes one episode tick by tick.
 pub struct EpisodeWriter {
@@ -121,7 +132,7 @@ pub struct EpisodeWriter {
     partial: PathBuf,
     target: PathBuf,
     config: WriterConfig,
-    channels: [Option<u16>; 4],
+    channels: [Option<u16>; TOPICS],
     sequence: u32,
     last_stamp: Option<u64>,
     frames: u64,
@@ -190,7 +201,7 @@ impl EpisodeWriter {
             partial: partial.to_path_buf(),
             target,
             config,
-            channels: [None; 4],
+            channels: [None; TOPICS],
             sequence: 0,
             last_stamp: None,
             frames: 0,
@@ -229,8 +240,14 @@ impl EpisodeWriter {
         };
         let image = cdr::encode(&image, "sensor_msgs/msg/CompressedImage")?;
         self.put(Topic::Camera, step.stamp_ns, &image)?;
+        let (width, height) = image_io::dimensions(&step.jpeg, &ReadLimits::default(), &|| {
+            format!("episode {} frame {}", self.meta.episode_id, self.frames)
+        })?;
+        let info = camera_info(stamp, width, height);
+        self.put(Topic::CameraInfo, step.stamp_ns, &cdr::encode(&info, "sensor_msgs/msg/CameraInfo")?)?;
         let odom = cdr::encode(&odometry(stamp, &step.odom), "nav_msgs/msg/Odometry")?;
         self.put(Topic::Odom, step.stamp_ns, &odom)?;
+        self.put(Topic::Tf, step.stamp_ns, &cdr::encode(&tf(stamp, &step.odom), "tf2_msgs/msg/TFMessage")?)?;
         if let Some(cmd) = &step.cmd {
             let t = Twist {
                 linear: Vector3 { x: cmd.linear_x, y: 0.0, z: 0.0 },
@@ -241,6 +258,7 @@ impl EpisodeWriter {
         if let Some(p) = &step.policy {
             let msg = policy_msg(stamp, p);
             self.put(Topic::Policy, step.stamp_ns, &cdr::encode(&msg, "navifleet_msgs/msg/PolicyStep")?)?;
+            self.put(Topic::Waypoints, step.stamp_ns, &cdr::encode(&path(stamp, p), "nav_msgs/msg/Path")?)?;
         }
         self.last_stamp = Some(step.stamp_ns);
         self.frames += 1;
@@ -333,6 +351,9 @@ impl EpisodeWriter {
             Topic::Odom => (TOPIC_ODOM, schemas::odometry()?),
             Topic::Cmd => (TOPIC_CMD_VEL, schemas::twist()?),
             Topic::Policy => (TOPIC_POLICY, schemas::policy_step()?),
+            Topic::Tf => (TOPIC_TF, schemas::tf()?),
+            Topic::CameraInfo => (TOPIC_CAMERA_INFO, schemas::camera_info()?),
+            Topic::Waypoints => (TOPIC_WAYPOINTS, schemas::path()?),
         };
         let sid = self
             .mcap
@@ -362,6 +383,55 @@ fn odometry(stamp: Time, o: &Odom) -> cdr::Odometry {
             covariance: Cov36([0.0; 36]),
         },
     }
+}
+
+/// The robot's pose as `/tf`'s odom → base_link transform.
+fn tf(stamp: Time, o: &Odom) -> TfMessage {
+    TfMessage {
+        transforms: vec![TransformStamped {
+            header: Header { stamp, frame_id: FRAME_ODOM.into() },
+            child_frame_id: FRAME_BASE.into(),
+            transform: Transform {
+                translation: Vector3 { x: o.x, y: o.y, z: 0.0 },
+                rotation: Quaternion::from_yaw(o.yaw),
+            },
+        }],
+    }
+}
+
+/// The frame size, uncalibrated (ROS's convention: all-zero intrinsics), identity rectification.
+fn camera_info(stamp: Time, width: u32, height: u32) -> CameraInfo {
+    let identity = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    CameraInfo {
+        header: Header { stamp, frame_id: FRAME_CAMERA.into() },
+        height,
+        width,
+        distortion_model: String::new(),
+        d: Vec::new(),
+        k: [0.0; 9],
+        r: identity,
+        p: [0.0; 12],
+        binning_x: 0,
+        binning_y: 0,
+        roi: RegionOfInterest::default(),
+    }
+}
+
+/// The policy's waypoints as a path in the robot frame.
+fn path(stamp: Time, p: &PolicyOutput) -> cdr::Path {
+    let header = Header { stamp, frame_id: FRAME_BASE.into() };
+    let poses = p
+        .waypoints
+        .iter()
+        .map(|w| PoseStamped {
+            header: header.clone(),
+            pose: Pose {
+                position: Vector3 { x: f64::from(w[0]), y: f64::from(w[1]), z: 0.0 },
+                orientation: Quaternion::from_yaw(0.0),
+            },
+        })
+        .collect();
+    cdr::Path { header, poses }
 }
 
 fn policy_msg(stamp: Time, p: &PolicyOutput) -> cdr::PolicyStepMsg {
