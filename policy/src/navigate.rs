@@ -10,7 +10,10 @@
 //! 1. push the frame into the context queue (the last `context_size + 1` frames);
 //! 2. candidates = map nodes `start..=end` with `start = max(closest − r, 0)` and
 //!    `end = min(closest + r + 1, goal)` ([`candidate_window`]);
-//! 3. batch-encode (context, candidate) with goal mask 0 and run the distance head;
+//! 3. batch-encode (context, candidate) with goal mask 0 and run the distance head — each
+//!    camera frame's observation token is encoded once, when the frame arrives, and reused for
+//!    the next `context_size` steps and every candidate; only the goal backbone runs per
+//!    candidate;
 //! 4. `closest = start + argmin`, sub-goal `= start + min(argmin + [d_min < close_threshold],
 //!    len − 1)` ([`localize`]);
 //! 5. generate `num_samples` chunks from the sub-goal's context vector with the configured prior
@@ -293,6 +296,9 @@ pub struct TopoNavigator {
     nodes: Vec<Vec<u8>>,
     /// The last `context_size + 1` frames, CHW uint8, oldest first.
     context: VecDeque<Vec<u8>>,
+    /// Each context frame's observation token `[1, E]`, encoded once when the frame arrives
+    /// and reused for the next `context_size` steps (same order as `context`).
+    tokens: VecDeque<Tensor<2>>,
     closest_node: usize,
     goal_node: usize,
     reached_goal: bool,
@@ -338,6 +344,7 @@ impl TopoNavigator {
             goal_node: nodes.len() - 1,
             nodes,
             context: VecDeque::with_capacity(capacity),
+            tokens: VecDeque::with_capacity(capacity),
             closest_node: 0,
             reached_goal: false,
             goal_distance: None,
@@ -400,8 +407,11 @@ impl TopoNavigator {
                 "the cvae prior was asked for, but this checkpoint has no CVAE".into(),
             ));
         }
+        // The cached tokens are the old encoder's: encode the context again with the new one.
+        let tokens = self.context.iter().map(|f| frame_token(&policy, f, self.hw)).collect::<Result<VecDeque<_>>>()?;
         self.policy = policy;
         self.prior = prior;
+        self.tokens = tokens;
         Ok(())
     }
 
@@ -413,7 +423,7 @@ impl TopoNavigator {
         }
         let started = Instant::now();
         let obs = self.context_tensor()?;
-        let (loc, c) = self.localize_window(&obs)?;
+        let (loc, c) = self.localize_window()?;
         let ctx = EncodedContext { c: c.narrow(0, loc.subgoal_row, 1), obs };
         self.act(ctx, loc.subgoal, started, rng)
     }
@@ -432,10 +442,9 @@ impl TopoNavigator {
         self.closest_node = closest.min(self.goal_node);
         self.goal_distance = None;
         let subgoal = (self.closest_node + 1).min(self.goal_node);
-        let device = self.policy.device();
-        let goal = images_to_tensor(&self.nodes[subgoal], 1, 1, self.hw, &device)?;
-        let encoded = self.policy.encode(obs.clone(), goal, Tensor::<1>::zeros([1], &device))?;
-        let ctx = EncodedContext { c: encoded.c, obs };
+        let goal = images_to_tensor(&self.nodes[subgoal], 1, 1, self.hw, &self.policy.device())?;
+        let c = self.context_vectors(goal)?;
+        let ctx = EncodedContext { c, obs };
         self.act(ctx, subgoal, started, rng)
     }
 
@@ -460,8 +469,7 @@ impl TopoNavigator {
             return Ok(self.idle_step());
         }
         let started = Instant::now();
-        let obs = self.context_tensor()?;
-        let (loc, _) = self.localize_window(&obs)?;
+        let (loc, _) = self.localize_window()?;
         self.reached_goal = self.goal_latched();
         Ok(NavStep {
             command: VelocityCommand::default(),
@@ -479,12 +487,47 @@ impl TopoNavigator {
     /// latch holds or while waiting for context).
     fn push_frame(&mut self, frame_hwc: &[u8]) -> Result<bool> {
         let frame = hwc_to_chw(frame_hwc, self.hw)?;
+        // Once the goal is latched nothing is inferred again: no token to encode.
+        let token = if self.reached_goal { None } else { Some(frame_token(&self.policy, &frame, self.hw)?) };
         let frames = self.policy.config().num_frames();
         if self.context.len() == frames {
             self.context.pop_front();
+            self.tokens.pop_front();
         }
         self.context.push_back(frame);
+        if let Some(t) = token {
+            self.tokens.push_back(t);
+        }
         Ok(!(self.reached_goal || (self.cfg.context_fill == ContextFill::Wait && self.context.len() < frames)))
+    }
+
+    /// The context's tokens, oldest first, padded at the front like [`Self::context_tensor`],
+    /// as `[1, F, E]`.
+    fn context_tokens(&self) -> Result<Tensor<3>> {
+        let frames = self.policy.config().num_frames();
+        let Some(oldest) = self.tokens.front() else {
+            return Err(PolicyError::Unsupported("no context frame yet".into()));
+        };
+        let pad = frames - self.tokens.len();
+        let rows: Vec<Tensor<2>> =
+            std::iter::repeat_n(oldest.clone(), pad).chain(self.tokens.iter().cloned()).collect();
+        Ok(Tensor::stack::<3>(rows, 1))
+    }
+
+    /// Context vectors `[K, E]` of the context with each of `goals` (`[K, 3, H, W]`): the
+    /// cached frame tokens, one goal-backbone pass per goal over [current frame ‖ goal], and
+    /// the transformer. The same maths as `Policy::encode` on the stacked frames, without
+    /// encoding each context frame again for every goal and every step.
+    fn context_vectors(&self, goals: Tensor<4>) -> Result<Tensor<2>> {
+        let [k, _, h, w] = goals.dims();
+        let device = self.policy.device();
+        let current = self.context.back().ok_or_else(|| PolicyError::Unsupported("no context frame yet".into()))?;
+        let current = images_to_tensor(current, 1, 1, self.hw, &device)?.expand([k, 3, h, w]);
+        let encoder = &self.policy.model().vision_encoder;
+        let goal_tokens = encoder.try_encode_goal(current, goals)?;
+        let tokens = self.context_tokens()?;
+        let [_, f, e] = tokens.dims();
+        encoder.try_fuse(tokens.expand([k, f, e]), goal_tokens, Tensor::<1>::zeros([k], &device))
     }
 
     /// The context, oldest first, padded at the front with the oldest frame, as `[1, 3·F, H, W]`.
@@ -504,21 +547,18 @@ impl TopoNavigator {
 
     /// Encodes (context, candidate) for the window around the closest node, runs the distance
     /// head and moves the closest node; returns the localisation and the window's context vectors.
-    fn localize_window(&mut self, obs: &Tensor<4>) -> Result<(Localization, Tensor<2>)> {
+    fn localize_window(&mut self) -> Result<(Localization, Tensor<2>)> {
         let device = self.policy.device();
-        let frames = self.policy.config().num_frames();
-        let [h, w] = self.hw;
         let (start, end) = candidate_window(self.closest_node, self.goal_node, self.cfg.radius);
         let k = end - start + 1;
         let cand_px: Vec<u8> = self.nodes[start..=end].concat();
         let candidates = images_to_tensor(&cand_px, k, 1, self.hw, &device)?;
-        let obs_k = obs.clone().expand([k, 3 * frames, h, w]);
-        let encoded = self.policy.encode(obs_k, candidates, Tensor::<1>::zeros([k], &device))?;
-        let dists = read_f32(self.policy.model().distance(encoded.c.clone()).into_data())?;
+        let c = self.context_vectors(candidates)?;
+        let dists = read_f32(self.policy.model().distance(c.clone()).into_data())?;
         let loc = localize(start, &dists, self.cfg.close_threshold)?;
         self.closest_node = loc.closest;
         self.goal_distance = (end == self.goal_node).then(|| dists[end - start]);
-        Ok((loc, encoded.c))
+        Ok((loc, c))
     }
 
     /// Generates the chunks from `ctx` (one row: the sub-goal's context), follows sample 0's
@@ -586,6 +626,12 @@ impl TopoNavigator {
             inference_time: Duration::ZERO,
         }
     }
+}
+
+/// One frame's observation token `[1, E]` (CHW uint8 in, normalised like every model input).
+fn frame_token(policy: &Policy, frame_chw: &[u8], hw: [usize; 2]) -> Result<Tensor<2>> {
+    let t = images_to_tensor(frame_chw, 1, 1, hw, &policy.device())?;
+    policy.model().vision_encoder.try_encode_frames(t)
 }
 
 fn node_error(i: usize, e: PolicyError) -> PolicyError {
@@ -786,6 +832,39 @@ mod tests {
             |v: &[NavStep]| v.iter().map(|s| (s.command, s.closest_node, s.samples.clone())).collect::<Vec<_>>();
         assert_eq!(strip(&a), strip(&run(7)));
         assert_ne!(strip(&a), strip(&run(8)));
+    }
+
+    /// The cached-token path gives the context vectors the whole-stack `Policy::encode` gives:
+    /// while the context fills (front padding), once it slides, and after a policy swap (whose
+    /// encoder re-encodes the cached frames).
+    #[test]
+    fn cached_frame_tokens_equal_encoding_the_whole_stack() {
+        let policy = small_policy();
+        let [w, h] = policy.config().image_size;
+        let map: Vec<Vec<u8>> = (0..12).map(|i| image(i, [h, w])).collect();
+        let refs: Vec<&[u8]> = map.iter().map(Vec::as_slice).collect();
+        let cfg = NavigatorConfig { context_fill: ContextFill::RepeatFirst, ..NavigatorConfig::default() };
+        let mut nav = TopoNavigator::new(policy, &refs, cfg).unwrap();
+        let device = nav.policy.device();
+        let frames = nav.policy.config().num_frames();
+        let mut compare = |nav: &mut TopoNavigator, tick: u8| {
+            nav.push_frame(&image(100 + tick, [h, w])).unwrap();
+            let k = 5;
+            let cand_px: Vec<u8> = nav.nodes[2..2 + k].concat();
+            let candidates = images_to_tensor(&cand_px, k, 1, nav.hw, &device).unwrap();
+            let cached = nav.context_vectors(candidates.clone()).unwrap();
+            let obs = nav.context_tensor().unwrap().expand([k, 3 * frames, h, w]);
+            let whole = nav.policy.encode(obs, candidates, Tensor::<1>::zeros([k], &device)).unwrap().c;
+            let (a, b) = (read_f32(cached.into_data()).unwrap(), read_f32(whole.into_data()).unwrap());
+            assert_eq!(a.len(), b.len());
+            let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 1e-4, "tick {tick}: max |cached - whole| = {worst}");
+        };
+        for tick in 0..(frames as u8 + 3) {
+            compare(&mut nav, tick);
+        }
+        nav.replace_policy(small_policy()).unwrap();
+        compare(&mut nav, 50);
     }
 
     #[test]
