@@ -847,7 +847,7 @@ mod tests {
         let mut nav = TopoNavigator::new(policy, &refs, cfg).unwrap();
         let device = nav.policy.device();
         let frames = nav.policy.config().num_frames();
-        let mut compare = |nav: &mut TopoNavigator, tick: u8| {
+        let compare = |nav: &mut TopoNavigator, tick: u8| {
             nav.push_frame(&image(100 + tick, [h, w])).unwrap();
             let k = 5;
             let cand_px: Vec<u8> = nav.nodes[2..2 + k].concat();
