@@ -18,14 +18,15 @@
 #            goes to $OUT/results.md, never to docs/.
 # Scale (environment): EPISODES (204), EPISODES_PER_WORLD (34), HELDOUT (24), STEPS (3000), BATCH
 # (32), CVAE_STEPS (1500), EVAL_EPISODES per scene × world × task (9 → 54 routes per task and k),
-# EVAL_MAX_STEPS (200), LR (3e-4), METHODS ("gaussian rule cvae ddpm"), ORACLES (the oracle rows
+# EVAL_MAX_STEPS (200), LR (3e-4), METHODS ("gaussian rule cvae ddpm"), CLOSED_LOOP_METHODS (the
+# methods evaluated in closed loop, default METHODS; the others get offline tables only), ORACLES (the oracle rows
 # that attribute failures: "true_localisation,expert_actions"; empty for none), OUT (runs/claims),
 # NO_DOCS (set: leave docs/ alone).
 # A full run takes hours on 2 cores; every step resumes or is skipped when its output exists.
 set -euo pipefail
 # The command as run, with the scale variables that were set, for the report.
 command_line="$(for v in EPISODES EPISODES_PER_WORLD HELDOUT STEPS BATCH CVAE_STEPS EVAL_EPISODES EVAL_MAX_STEPS \
-  MAX_SAMPLES MAX_DIAG_SAMPLES EVAL_WORLDS EVAL_SCENES LR METHODS ORACLES OUT; do
+  MAX_SAMPLES MAX_DIAG_SAMPLES EVAL_WORLDS EVAL_SCENES LR METHODS CLOSED_LOOP_METHODS ORACLES OUT; do
   [[ -n "${!v+x}" ]] && printf '%s=%q ' "$v" "${!v}"; done)ops/experiments/claims/run.sh $*"
 cd "$(dirname "$0")/../../.."
 root="$PWD"
@@ -48,6 +49,7 @@ EVAL_EPISODES="${EVAL_EPISODES:-9}" EVAL_MAX_STEPS="${EVAL_MAX_STEPS:-200}" MAX_
 EVAL_WORLDS="${EVAL_WORLDS:-111,112,113}" EVAL_SCENES="${EVAL_SCENES:-indoor,outdoor}"
 ORACLES="${ORACLES-true_localisation,expert_actions}"
 METHODS="${METHODS:-gaussian rule cvae ddpm}" MAX_DIAG_SAMPLES="${MAX_DIAG_SAMPLES:-128}"
+CLOSED_LOOP_METHODS="${CLOSED_LOOP_METHODS-$METHODS}"
 OUT="${OUT:-runs/claims}"
 mkdir -p "$OUT"
 out="$(cd "$OUT" && pwd)"
@@ -161,11 +163,13 @@ done
 
 # 3. Offline diagnostics on the held-out worlds.
 for m in $METHODS; do
+  [[ -f "$out/offline-$m.md" ]] && continue
   samplers=(--samplers heun,ancestral,dbim); [[ $m == ddpm ]] && samplers=()
   "$trainer" action-mse --store "$out/runs/$m/checkpoints" --data "$out/data/heldout" --k 10,7,4,2,1 \
-    "${samplers[@]}" --num-samples 8 --max-samples "$MAX_SAMPLES" --out "$out/offline-$m" > "$out/offline-$m.md"
+    "${samplers[@]}" --num-samples 8 --max-samples "$MAX_SAMPLES" --out "$out/offline-$m" > "$out/offline-$m.md.partial"
+  mv "$out/offline-$m.md.partial" "$out/offline-$m.md"
+  ran=1
 done
-ran=1
 phase offline
 
 # 4. Closed-loop evaluation on two workers (they fetch and verify the signed checkpoints).
@@ -178,7 +182,7 @@ for w in 1 2; do
   pids+=($!)
 done
 trap 'kill "${pids[@]}" 2>/dev/null || true' EXIT
-for m in $METHODS; do
+for m in $CLOSED_LOOP_METHODS; do
   [[ -f "$out/eval-$m.md" ]] && continue
   "$trainer" eval --config "$out/$m.toml" --store "$out/runs/$m/checkpoints" --deployment "claims-eval" \
     --listen "tcp/127.0.0.1:$port" --no-connect --out "$out/eval-$m" > "$out/eval-$m.md.partial"
@@ -229,7 +233,7 @@ done
     echo
     echo "Closed loop:"
     echo
-    cat "$out/eval-$m.md"
+    if [[ -f "$out/eval-$m.md" ]]; then cat "$out/eval-$m.md"; else echo "not run (CLOSED_LOOP_METHODS=\"$CLOSED_LOOP_METHODS\")."; fi
   done
 } > "$report"
 if [[ $tiny == 0 && -z "${NO_DOCS:-}" ]]; then
