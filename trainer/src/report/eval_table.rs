@@ -521,19 +521,14 @@ fn checkpoint_section(md: &mut String, ckpt: &CheckpointId, rows: &[EvalRow]) {
     md.push_str("\n|---|---|");
     md.push_str(&"---|---|---|".repeat(tasks.len()));
     md.push('\n');
+    // One checkpoint per section: it is the DDPM baseline or it is not.
+    let ddpm = rows.iter().any(|r| r.group.ddpm);
     let mut last_scene = None;
     for &(scene, prior, k, oracle) in &methods {
         let label = if last_scene == Some(scene) { String::new() } else { md_cell(&capitalised(scene)) };
         last_scene = Some(scene);
-        let g = EvalGroup {
-            checkpoint: ckpt.clone(),
-            scene: scene.into(),
-            task: String::new(),
-            prior,
-            k,
-            ddpm: false,
-            oracle,
-        };
+        let g =
+            EvalGroup { checkpoint: ckpt.clone(), scene: scene.into(), task: String::new(), prior, k, ddpm, oracle };
         let _ = write!(md, "| {label} | {} |", g.method());
         for t in &tasks {
             match rows.iter().find(|r| {
@@ -992,6 +987,11 @@ ckpt-a,indoor,adaptation,gaussian,10,\"Gaussian prior, k=10\",1,1,1,1.000000,0.2
             results.iter().map(|r| r.checkpoint.clone()).take(1).collect();
         let md = EvalTable::from_results(&results).label_ddpm(&ids).to_markdown("t");
         assert!(md.contains("DDPM baseline, k="), "{md}");
+        // Table 1 names it too, not only the per-group table.
+        let ckpt = ids.iter().next().unwrap().as_str().to_string();
+        let section = md.split("## Checkpoint").find(|s| s.contains(&ckpt)).unwrap();
+        let table1 = section.split("### All groups").next().unwrap();
+        assert!(table1.contains("DDPM baseline, k=") && !table1.contains("Gaussian prior, k="), "{table1}");
         let plain = EvalTable::from_results(&results).to_markdown("t");
         assert!(!plain.contains("DDPM"), "{plain}");
     }
