@@ -10,36 +10,15 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use navifleet_dataset::import::{ImportedEpisode, RosbagImportConfig, import_rosbag};
 use navifleet_dataset::{EpisodeReader, Error, ReadLimits, file_sha256};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// True when python3 has rosbags (and numpy, ruamel.yaml, which it brings). Without it the
-/// calling test skips loudly, unless NAVIFLEET_REQUIRE_PY=1 (CI), where it fails.
+/// rosbags (and numpy, ruamel.yaml, which it brings) for the bag-writing fixture.
 fn rosbags_ready(test: &str) -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import rosbags.rosbag2, rosbags.typesys, numpy, ruamel.yaml"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if ok {
-        return true;
-    }
-    let required = std::env::var("NAVIFLEET_REQUIRE_PY").is_ok_and(|v| v == "1");
-    assert!(
-        !required,
-        "{test}: NAVIFLEET_REQUIRE_PY=1 but python3 with rosbags is missing (pip install rosbags==0.11.9)"
-    );
-    use std::io::Write;
-    let _ = writeln!(
-        std::io::stderr(),
-        "\n!!!!!!!! SKIPPED {test}: python3 with rosbags not found; \
-         set NAVIFLEET_REQUIRE_PY=1 to make this a failure !!!!!!!!\n"
-    );
-    false
+    common::python_has(test, "rosbags.rosbag2, rosbags.typesys, numpy, ruamel.yaml", "rosbags==0.11.9")
 }
 
 /// `write_rosbag2.py OUT STORAGE LAYOUT CAMERA JPEG`: a bag folder written by rosbags.
