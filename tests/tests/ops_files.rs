@@ -679,16 +679,8 @@ fn block_after(doc: &str, marker: &str, fence: &str) -> String {
 fn the_episode_page_states_the_schemas_and_qos_the_writer_stores() {
     use navifleet_dataset::episode::schemas;
     let doc = std::fs::read_to_string(repo().join("docs/episodes.md")).unwrap();
-    for schema in [
-        schemas::compressed_image(),
-        schemas::odometry(),
-        schemas::twist(),
-        schemas::policy_step(),
-        schemas::tf(),
-        schemas::camera_info(),
-        schemas::path(),
-    ] {
-        let schema = schema.unwrap();
+    for (_, type_name) in schemas::CHANNELS {
+        let schema = schemas::schema(type_name).unwrap();
         let marker = format!("<!-- episode-schema: {} -->\n", schema.name);
         let stated = block_after(&doc, &marker, "```text\n");
         assert_eq!(

@@ -11,41 +11,23 @@ use navifleet_ros2::definitions::{
 };
 pub use navifleet_ros2::definitions::{POLICY_STEP_MSG, RosSchema};
 
+use super::{TOPIC_CAMERA, TOPIC_CAMERA_INFO, TOPIC_CMD_VEL, TOPIC_ODOM, TOPIC_POLICY, TOPIC_TF, TOPIC_WAYPOINTS};
 use crate::error::Result;
 
-/// `sensor_msgs/msg/CompressedImage`, the camera channel.
-pub fn compressed_image() -> Result<RosSchema> {
-    Ok(definitions::schema(COMPRESSED_IMAGE)?)
-}
+/// Every channel an episode file may carry, with its ROS type, in the writer's channel order.
+pub const CHANNELS: [(&str, &str); 7] = [
+    (TOPIC_CAMERA, COMPRESSED_IMAGE),
+    (TOPIC_ODOM, ODOMETRY),
+    (TOPIC_CMD_VEL, TWIST),
+    (TOPIC_POLICY, POLICY_STEP),
+    (TOPIC_TF, TF_MESSAGE),
+    (TOPIC_CAMERA_INFO, CAMERA_INFO),
+    (TOPIC_WAYPOINTS, PATH),
+];
 
-/// `nav_msgs/msg/Odometry`, the pose channel.
-pub fn odometry() -> Result<RosSchema> {
-    Ok(definitions::schema(ODOMETRY)?)
-}
-
-/// `geometry_msgs/msg/Twist`, the velocity command channel.
-pub fn twist() -> Result<RosSchema> {
-    Ok(definitions::schema(TWIST)?)
-}
-
-/// `navifleet_msgs/msg/PolicyStep`, the policy output and intervention channel.
-pub fn policy_step() -> Result<RosSchema> {
-    Ok(definitions::schema(POLICY_STEP)?)
-}
-
-/// `tf2_msgs/msg/TFMessage`, the `/tf` channel.
-pub fn tf() -> Result<RosSchema> {
-    Ok(definitions::schema(TF_MESSAGE)?)
-}
-
-/// `sensor_msgs/msg/CameraInfo`, the camera's frame size.
-pub fn camera_info() -> Result<RosSchema> {
-    Ok(definitions::schema(CAMERA_INFO)?)
-}
-
-/// `nav_msgs/msg/Path`, the policy's waypoints.
-pub fn path() -> Result<RosSchema> {
-    Ok(definitions::schema(PATH)?)
+/// The full `ros2msg` schema of `type_name` as the episode files store it.
+pub fn schema(type_name: &str) -> Result<RosSchema> {
+    Ok(definitions::schema(type_name)?)
 }
 
 /// Channel metadata key that rosbag2 reads to restore publisher QoS on playback.
@@ -75,8 +57,8 @@ mod tests {
 
     #[test]
     fn every_channel_has_its_schema() {
-        for s in [compressed_image(), odometry(), twist(), policy_step(), tf(), camera_info(), path()] {
-            assert!(!s.unwrap().text.is_empty());
+        for (_, type_name) in CHANNELS {
+            assert!(!schema(type_name).unwrap().text.is_empty());
         }
     }
 

@@ -13,11 +13,8 @@ use mcap::records::{MessageHeader, Metadata};
 
 use super::frame::{EpisodeStep, Odom, PolicyOutput};
 use super::meta::{EpisodeMeta, META_RECORD, Outcome, RecordingState};
-use super::schemas::{self, RosSchema};
-use super::{
-    FRAME_BASE, FRAME_CAMERA, FRAME_ODOM, TOPIC_CAMERA, TOPIC_CAMERA_INFO, TOPIC_CMD_VEL, TOPIC_ODOM, TOPIC_POLICY,
-    TOPIC_TF, TOPIC_WAYPOINTS,
-};
+use super::schemas;
+use super::{FRAME_BASE, FRAME_CAMERA, FRAME_ODOM};
 use crate::error::{Error, Result};
 use crate::limits::ReadLimits;
 use crate::{fsutil, image_io};
@@ -111,6 +108,7 @@ impl Seek for DurableFile {
     }
 }
 
+/// A channel of the file: its index in [`schemas::CHANNELS`].
 #[derive(Clone, Copy)]
 enum Topic {
     Camera,
@@ -122,8 +120,8 @@ enum Topic {
     Waypoints,
 }
 
-/// How many [`Topic`]s there are.
-const TOPICS: usize = 7;
+/// How many [`Topic`]s there are (one per [`schemas::CHANNELS`] entry, in its order).
+const TOPICS: usize = schemas::CHANNELS.len();
 
 /// Writes one episode tick by tick.
 pub struct EpisodeWriter {
@@ -346,15 +344,8 @@ impl EpisodeWriter {
         if let Some(id) = self.channels[topic as usize] {
             return Ok(id);
         }
-        let (name, schema): (&str, RosSchema) = match topic {
-            Topic::Camera => (TOPIC_CAMERA, schemas::compressed_image()?),
-            Topic::Odom => (TOPIC_ODOM, schemas::odometry()?),
-            Topic::Cmd => (TOPIC_CMD_VEL, schemas::twist()?),
-            Topic::Policy => (TOPIC_POLICY, schemas::policy_step()?),
-            Topic::Tf => (TOPIC_TF, schemas::tf()?),
-            Topic::CameraInfo => (TOPIC_CAMERA_INFO, schemas::camera_info()?),
-            Topic::Waypoints => (TOPIC_WAYPOINTS, schemas::path()?),
-        };
+        let (name, type_name) = schemas::CHANNELS[topic as usize];
+        let schema = schemas::schema(type_name)?;
         let sid = self
             .mcap
             .add_schema(&schema.name, "ros2msg", schema.text.as_bytes())
