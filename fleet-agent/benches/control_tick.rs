@@ -9,9 +9,11 @@
 //! rendering is not timed.
 //!
 //! `cargo bench -p navifleet-agent --bench control_tick [-- --preset small|reference|both]
-//! [--ticks N] [--k K] [--candidates C]`. Prints a Markdown table: p50 / p99 / mean / max over
-//! the timed ticks (after warm-up ticks) and how many would overrun the default 250 ms budget
-//! (one period at 4 Hz).
+//! [--ticks N] [--k K] [--candidates C] [--kernels fused|composed|both] [--blocks B]`. Prints a
+//! Markdown table: p50 / p99 / mean / max over the timed ticks (after warm-up ticks) and how
+//! many would overrun the default 250 ms budget (one period at 4 Hz). `--kernels both` times the
+//! policy's fused CPU kernels against the composed Burn forms (`navifleet_policy::set_fused_kernels`)
+//! side by side, in `B` interleaved blocks so that a drift in the machine's speed hits both.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -24,7 +26,7 @@ use navifleet_agent::frames::FrameTransform;
 use navifleet_agent::pilot::{Pilot, PolicyPilot};
 use navifleet_agent::simenv::SimEnvironment;
 use navifleet_policy::navigate::NavigatorConfig;
-use navifleet_policy::{Policy, PolicyConfig, PriorKind};
+use navifleet_policy::{Policy, PolicyConfig, PriorKind, set_fused_kernels};
 use navifleet_protocol::CheckpointId;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -35,10 +37,21 @@ struct Options {
     warmup: usize,
     k: u32,
     candidates: u32,
+    /// Which activation kernels to time: `[true]` fused, `[false]` composed, or both.
+    kernels: Vec<bool>,
+    blocks: usize,
 }
 
 fn options() -> Result<Options, String> {
-    let mut o = Options { presets: vec!["small", "reference"], ticks: 40, warmup: 3, k: 10, candidates: 8 };
+    let mut o = Options {
+        presets: vec!["small", "reference"],
+        ticks: 40,
+        warmup: 3,
+        k: 10,
+        candidates: 8,
+        kernels: vec![true],
+        blocks: 1,
+    };
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = |name: &str| args.next().ok_or_else(|| format!("{name} needs a value"));
@@ -56,12 +69,21 @@ fn options() -> Result<Options, String> {
             "--candidates" => {
                 o.candidates = value("--candidates")?.parse().map_err(|e| format!("--candidates: {e}"))?
             }
+            "--kernels" => {
+                o.kernels = match value("--kernels")?.as_str() {
+                    "fused" => vec![true],
+                    "composed" => vec![false],
+                    "both" => vec![false, true],
+                    other => return Err(format!("unknown --kernels {other} (fused, composed or both)")),
+                }
+            }
+            "--blocks" => o.blocks = value("--blocks")?.parse().map_err(|e| format!("--blocks: {e}"))?,
             "--bench" => {}
             other => return Err(format!("unknown argument {other}")),
         }
     }
-    if o.ticks == 0 {
-        return Err("--ticks must be at least 1".into());
+    if o.ticks == 0 || o.blocks == 0 {
+        return Err("--ticks and --blocks must be at least 1".into());
     }
     Ok(o)
 }
@@ -170,13 +192,19 @@ fn main() {
         "control tick (frame transform + navigator step), flex backend, k = {}, {} candidates, {cores} cores\n",
         o.k, o.candidates
     );
-    println!("| preset | ticks | p50 ms | p99 ms | mean ms | max ms | over 250 ms |");
-    println!("|---|---:|---:|---:|---:|---:|---:|");
-    for preset in &o.presets {
+    println!("| preset | kernels | block | ticks | p50 ms | p99 ms | mean ms | max ms | over 250 ms |");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|");
+    let runs = (0..o.blocks).flat_map(|block| {
+        o.presets.iter().flat_map(move |&preset| o.kernels.iter().map(move |&fused| (block, preset, fused)))
+    });
+    for (block, preset, fused) in runs {
+        set_fused_kernels(fused);
         match bench(preset, &o) {
             Ok(r) => println!(
-                "| {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} |",
+                "| {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} |",
                 r.preset,
+                if fused { "fused" } else { "composed" },
+                block + 1,
                 r.ticks,
                 ms(r.p50),
                 ms(r.p99),

@@ -12,7 +12,7 @@ use navifleet_policy::config::{Method, PolicyConfig, PriorKind};
 use navifleet_policy::encoder::set_parallel_backbones;
 use navifleet_policy::processor::TrainBatch;
 use navifleet_policy::train_step::data_parallel_gradients;
-use navifleet_policy::{GenerateOptions, Policy};
+use navifleet_policy::{GenerateOptions, Policy, set_fused_kernels};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
@@ -40,6 +40,14 @@ fn time(mut f: impl FnMut(), warmup: usize, min_runs: usize, max_runs: usize, bu
     let median = samples[samples.len() / 2];
     let p90 = samples[(samples.len() * 9 / 10).min(samples.len() - 1)];
     (median, p90, samples.len())
+}
+
+/// Runs `f` with the activations composed from Burn ops instead of the fused kernels.
+fn composed<T>(f: impl FnOnce() -> T) -> T {
+    set_fused_kernels(false);
+    let out = f();
+    set_fused_kernels(true);
+    out
 }
 
 fn images(b: usize, ch: usize, cfg: &PolicyConfig, device: &Device) -> Tensor<4> {
@@ -88,6 +96,11 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
             set_parallel_backbones(false);
             push(work, time(encode, warm, min, 200, budget));
             set_parallel_backbones(true);
+        }
+        // The same with the activations composed from Burn ops (see `set_fused_kernels`).
+        let work = format!("encoder B={b}, composed activations");
+        if want(&work) {
+            push(work, composed(|| time(encode, warm, min, 200, budget)));
         }
         let masked = || {
             if let Ok(ctx) = policy.encode_masked(obs.clone()) {
@@ -147,8 +160,16 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
             }
         }
     }
+    if want("generate gaussian B=1 k=10, composed activations") {
+        let row = composed(|| generate(1, 1, 10, Method::Bridge, &mut rng));
+        push("generate gaussian B=1 k=10, composed activations".to_string(), row);
+    }
     if want("1 context × 8 samples k=10") {
         push("1 context × 8 samples k=10".to_string(), generate(1, 8, 10, Method::Bridge, &mut rng));
+    }
+    if want("1 context × 8 samples k=10, composed activations") {
+        let row = composed(|| generate(1, 8, 10, Method::Bridge, &mut rng));
+        push("1 context × 8 samples k=10, composed activations".to_string(), row);
     }
     if want("NoMaD DDPM B=1 k=10") {
         push("NoMaD DDPM B=1 k=10".to_string(), generate(1, 1, 10, Method::Ddpm, &mut rng));
@@ -170,16 +191,19 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
     // speed during the run hits them alike. (Single steps interleaved were measured up to 50 %
     // slower than blocks, 2 shards 497 ms against 386 ms, probably as the variants' models
     // evict each other's buffers.)
-    let variants: Vec<(usize, String)> = [1usize, 2]
+    let variants: Vec<(usize, bool, String)> = [(1usize, true), (2, true), (2, false)]
         .into_iter()
-        .map(|shards| {
-            let work = match shards {
+        .map(|(shards, fused)| {
+            let mut work = match shards {
                 1 => "train step B=32 (fwd + bwd + AdamW), 1 shard".to_string(),
                 n => format!("train step B=32 (fwd + bwd + AdamW), {n} shards"),
             };
-            (shards, work)
+            if !fused {
+                work.push_str(", composed activations");
+            }
+            (shards, fused, work)
         })
-        .filter(|(_, work)| want(work))
+        .filter(|(_, _, work)| want(work))
         .collect();
     let mut states = Vec::new();
     for _ in &variants {
@@ -189,8 +213,9 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
     let (rounds, block) = if quick { (1, 4) } else { (3, 6) };
     let mut samples = vec![Vec::new(); variants.len()];
     for round in 0..rounds {
-        for (i, (shards, _)) in variants.iter().enumerate() {
+        for (i, (shards, fused, _)) in variants.iter().enumerate() {
             let (model, opt) = &mut states[i];
+            set_fused_kernels(*fused);
             // The block's first step is its warm-up.
             for step in 0..=block {
                 let t = Instant::now();
@@ -204,7 +229,8 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
             }
         }
     }
-    for ((_, work), mut v) in variants.into_iter().zip(samples) {
+    set_fused_kernels(true);
+    for ((_, _, work), mut v) in variants.into_iter().zip(samples) {
         v.sort_by(f64::total_cmp);
         let p90 = v[(v.len() * 9 / 10).min(v.len() - 1)];
         push(work, (v[v.len() / 2], p90, v.len()));

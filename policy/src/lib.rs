@@ -19,6 +19,7 @@
 //! - [`inference`]: `Policy`: encode once, generate N action chunks, predict goal distances.
 //! - [`navigate`]: the deployment loop — topological-map localisation, sub-goals, PD controller.
 //! - [`checkpoint`]: strict safetensors + JSON sidecar I/O, atomic writes.
+//! - `kernels`: fused SiLU/Mish kernels (forward and backward) for the CPU backend.
 //! - [`torch_state`]: official PyTorch state dicts (`.pth`, safetensors) in and out, strictly.
 //!
 //! The crate never picks a device: callers pass a `burn::tensor::Device` (see [`device`]).
@@ -37,6 +38,7 @@ pub mod encoder;
 pub mod error;
 pub mod heads;
 pub mod inference;
+mod kernels;
 pub mod losses;
 pub mod model;
 pub mod navigate;
@@ -50,4 +52,5 @@ pub use actions::ActionStats;
 pub use config::{Method, PolicyConfig, PriorKind, SamplerKind};
 pub use error::{PolicyError, Result};
 pub use inference::{EncodedContext, GenerateOptions, Generated, Policy};
+pub use kernels::set_fused_kernels;
 pub use model::NaviBridge;

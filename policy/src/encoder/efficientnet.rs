@@ -11,8 +11,9 @@ use burn::nn::{Dropout, DropoutConfig, GroupNorm, GroupNormConfig, PaddingConfig
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Distribution, Tensor};
 
-use super::ops::{conv1x1, depthwise, global_mean, group_norm, pointwise_pooled, swish};
+use super::ops::{conv1x1, depthwise, global_mean, group_norm_then, pointwise_pooled};
 use crate::dropout::dropout;
+use crate::kernels::{Activation, swish};
 
 /// The resolution `efficientnet_pytorch` precomputes its "static same" padding for, whatever the
 /// real input size is. Reproducing this (not true same padding) is what makes imported weights
@@ -175,14 +176,14 @@ impl MbConv {
         let shortcut = self.residual.then(|| input.clone());
         let mut x = input;
         if let (Some(conv), Some(bn)) = (&self.expand_conv, &self.bn0) {
-            x = swish(group_norm(bn, conv1x1(conv, x)));
+            x = group_norm_then(bn, conv1x1(conv, x), Activation::Swish);
         }
-        x = swish(group_norm(&self.bn1, depthwise(&self.depthwise_conv, x)));
+        x = group_norm_then(&self.bn1, depthwise(&self.depthwise_conv, x), Activation::Swish);
         let [n, mid, _, _] = x.dims();
         let excite =
             pointwise_pooled(&self.se_expand, swish(pointwise_pooled(&self.se_reduce, global_mean(x.clone()))));
         x = x * sigmoid(excite).reshape([n, mid, 1, 1]);
-        x = group_norm(&self.bn2, conv1x1(&self.project_conv, x));
+        x = group_norm_then(&self.bn2, conv1x1(&self.project_conv, x), Activation::Identity);
         match shortcut {
             Some(input) => self.drop_connect.forward(x) + input,
             None => x,
@@ -239,11 +240,11 @@ impl EfficientNet {
     /// - input: `[N, in_channels, H, W]`
     /// - output: `[N, 1280, H', W']`, five halvings `n → ⌊n/2⌋` (3×3 for 96×96)
     pub fn forward_features(&self, input: Tensor<4>) -> Tensor<4> {
-        let mut x = swish(group_norm(&self.bn0, self.conv_stem.forward(input)));
+        let mut x = group_norm_then(&self.bn0, self.conv_stem.forward(input), Activation::Swish);
         for block in &self.blocks {
             x = block.forward(x);
         }
-        swish(group_norm(&self.bn1, conv1x1(&self.conv_head, x)))
+        group_norm_then(&self.bn1, conv1x1(&self.conv_head, x), Activation::Swish)
     }
 
     /// Pooled features: `forward_features`, global average pool, flatten, dropout.

@@ -19,7 +19,7 @@
 mod backbone;
 mod efficientnet;
 mod forward;
-mod ops;
+pub(crate) mod ops;
 #[cfg(test)]
 mod perf;
 mod pos_encoding;

@@ -7,8 +7,8 @@
 //! fixed cost of a few hundred ns per (sample, channel) plane, which dominates on the 6×6 and
 //! 3×3 maps of the last stages. Hence:
 //!
-//! - [`swish`]: `x / (1 + exp(−x))`, four passes instead of `silu`'s branchy sigmoid;
-//! - [`group_norm`]: group sums as gemm products (about 3× Burn's `GroupNorm`);
+//! - [`group_norm`]: group sums as gemm products (about 3× Burn's `GroupNorm`), and
+//!   [`group_norm_then`], GroupNorm and activation as one fused kernel on flex (`kernels`);
 //! - [`global_mean`]: the squeeze-excite and head pooling as a gemv (≈ 10× `adaptive_avg_pool2d`
 //!   on a 48×48 map);
 //! - [`depthwise`]: on small maps, the depthwise conv as one dense per-channel matrix product
@@ -27,15 +27,7 @@ use burn::nn::{GroupNorm, PaddingConfig2d};
 use burn::tensor::ops::{ConvOptions, PadMode};
 use burn::tensor::{Int, Tensor, TensorData};
 
-/// `x · sigmoid(x)` as `x / (1 + exp(−x))`.
-///
-/// On an autodiff device the exponent is clamped: without it a pre-activation below −88 gives
-/// `exp(−x) = ∞` and a NaN gradient, while its effect on the value is below 1e-33. Inference
-/// skips that pass: `x / ∞` is already the right value (−0).
-pub(crate) fn swish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    let exponent = if x.device().is_autodiff() { x.clone().clamp_min(-80.0).neg() } else { x.clone().neg() };
-    x / exponent.exp().add_scalar(1.0)
-}
+use crate::kernels::{self, Activation};
 
 /// `GroupNorm` (biased variance, `gn.epsilon`, per-channel affine) on an NCHW map.
 ///
@@ -63,6 +55,14 @@ pub(crate) fn group_norm(gn: &GroupNorm, x: Tensor<4>) -> Tensor<4> {
             centred * scale + beta.val().reshape([1, c, 1, 1])
         }
         _ => centred * scale,
+    }
+}
+
+/// `act(group_norm(gn, x))`: one fused kernel each way on flex, else the composed forms.
+pub(crate) fn group_norm_then(gn: &GroupNorm, x: Tensor<4>, act: Activation) -> Tensor<4> {
+    match kernels::fused_group_norm(gn, x, act) {
+        Ok(y) => y,
+        Err(x) => act.apply(group_norm(gn, x)),
     }
 }
 
@@ -295,7 +295,6 @@ pub(crate) fn depthwise_dense(conv: &Conv2d, x: Tensor<4>, padding: [usize; 4]) 
 mod tests {
     use super::*;
     use burn::nn::GroupNormConfig;
-    use burn::tensor::activation::silu;
     use burn::tensor::{Device, Distribution};
 
     fn max_rel(a: Tensor<4>, b: Tensor<4>) -> f32 {
@@ -349,11 +348,6 @@ mod tests {
     /// The formulations these ops replaced, kept as references for the equivalence tests.
     mod previous {
         use super::*;
-
-        pub fn swish(x: Tensor<4>) -> Tensor<4> {
-            let denominator = x.clone().clamp_min(-80.0).neg().exp().add_scalar(1.0);
-            x / denominator
-        }
 
         pub fn group_norm(gn: &GroupNorm, x: Tensor<4>) -> Tensor<4> {
             let [n, c, h, w] = x.dims();
@@ -581,27 +575,5 @@ mod tests {
         };
         assert!(close(gx, gx_want));
         assert!(close(gw, gw_want));
-    }
-
-    #[test]
-    fn swish_matches_silu_and_has_finite_gradients() {
-        let dev = Device::flex();
-        let x = Tensor::<4>::random([2, 3, 8, 8], Distribution::Normal(0.0, 6.0), &dev);
-        assert!(max_rel(swish(x.clone()), silu(x.clone())) < 1e-6);
-        assert!(max_rel(swish(x.clone()), previous::swish(x)) < 1e-6);
-        // Without the clamp (plain device) a very negative input still gives a finite −0.
-        let v = swish(Tensor::<1>::from_floats([-200.0, -90.0, 90.0], &dev)).try_to_vec_as::<f32>().unwrap();
-        assert!(v[0] == 0.0 && v[1].abs() < 1e-30 && (v[2] - 90.0).abs() < 1e-4, "{v:?}");
-
-        let train = Device::flex().autodiff();
-        let x = Tensor::<1>::from_floats([-200.0, -90.0, -5.0, 0.0, 5.0, 200.0], &train).require_grad();
-        let y = swish(x.clone());
-        let grad = x.grad(&y.clone().sum().backward()).unwrap();
-        let values = y.try_to_vec_as::<f32>().unwrap();
-        let grads = grad.try_to_vec_as::<f32>().unwrap();
-        assert!(values.iter().chain(&grads).all(|v| v.is_finite()));
-        assert!(values[0].abs() < 1e-30 && (values[5] - 200.0).abs() < 1e-3);
-        // d/dx x·σ(x) at 0 is 1/2.
-        assert!((grads[3] - 0.5).abs() < 1e-6);
     }
 }

@@ -14,7 +14,8 @@ use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Distribution, Tensor};
 
 use super::efficientnet::EfficientNet;
-use super::ops::{conv1x1, depthwise, global_mean, group_norm, pointwise_pooled, swish};
+use super::ops::{conv1x1, depthwise, global_mean, group_norm, pointwise_pooled};
+use crate::kernels::swish;
 
 fn sync<const D: usize>(x: &Tensor<D>) {
     // Reading one element forces the work on lazy backends; flex is eager anyway.

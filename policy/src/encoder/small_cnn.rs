@@ -7,8 +7,9 @@ use burn::nn::{Dropout, DropoutConfig, GroupNorm, GroupNormConfig, PaddingConfig
 use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Tensor};
 
-use super::ops::{conv_im2col, group_norm, swish};
+use super::ops::{conv_im2col, group_norm_then};
 use crate::dropout::dropout;
+use crate::kernels::Activation;
 
 /// One stage: Conv 3×3 stride 2 (padding 1) → GroupNorm → SiLU.
 #[derive(Module, Debug)]
@@ -74,7 +75,7 @@ impl SmallCnn {
                 0 => first_conv(&stage.conv, x),
                 _ => stage.conv.forward(x),
             };
-            x = swish(group_norm(&stage.norm, y));
+            x = group_norm_then(&stage.norm, y, Activation::Swish);
         }
         let pooled = adaptive_avg_pool2d(x, [1, 1]);
         let [n, c, _, _] = pooled.dims();

@@ -7,18 +7,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use super::conv::{TapConv1d, TapConvTranspose1d, group_norm, matmul_rows};
 use crate::config::UnetConfig;
-
-/// Mish, `x·tanh(softplus(x))`, as `x·n/(n + 2)` with `n = eˣ(eˣ + 2)`.
-///
-/// The identity `tanh(ln(1 + e)) = ((1+e)² − 1)/((1+e)² + 1)` avoids flex's scalar `tanh` and
-/// `log1p` (≈ 4× slower than this for the UNet's 512-element tensors; it runs 25 Mish per call).
-/// Clamping the exponent at 20 is exact in f32 (n/(n+2) rounds to 1 there, as torch's softplus
-/// threshold gives) and keeps `n` finite, so the backward pass never sees `inf/inf`.
-pub(crate) fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    let e = x.clone().clamp_max(20.0).exp();
-    let n = e.clone().add_scalar(2.0).mul(e);
-    x.mul(n.clone().div(n.add_scalar(2.0)))
-}
+use crate::kernels::mish;
 
 /// diffusion_policy's `SinusoidalPosEmb(dim)`: the noise-level ("timestep") embedding.
 ///

@@ -11,8 +11,8 @@ use std::collections::HashMap;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::ConditionalUnet1D;
-use super::blocks::mish;
 use super::conv::matmul_cat;
+use crate::kernels::mish;
 
 /// The condition half `Mish(c)·W_c + bias` of every block's FiLM vector, from
 /// [`ConditionalUnet1D::precompute_cond`]. Reuse it for every sampler step of one context.

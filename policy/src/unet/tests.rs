@@ -1,9 +1,9 @@
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Distribution, Gradients, Tensor, TensorData, Tolerance};
 
-use super::blocks::mish;
 use super::*;
 use crate::config::PolicyConfig;
+use crate::kernels::mish;
 
 pub(super) fn reference_unet(device: &Device) -> ConditionalUnet1D {
     PolicyConfig::reference().unet.init(2, 256, device)

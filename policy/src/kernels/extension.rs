@@ -1,0 +1,271 @@
+//! The fused kernels as a Burn backend extension: one trait with a flex implementation (the
+//! slice kernels of [`elementwise`] and [`group_norm`] on the tensors' own buffers) and an
+//! autodiff implementation whose backward pass is one fused kernel too, instead of the many
+//! recorded element-wise ops a composed SiLU, Mish or GroupNorm leaves for backward.
+//!
+//! Only flex is routed here (see [`super::on_flex_f32`]); other backends keep the composed
+//! forms, which their own kernels run well.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
+use burn::backend::flex::{FlexTensor, Layout};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, AutodiffBackend, Backend, Flex, backend_extension};
+use burn::tensor::{Bytes, DType, Shape};
+
+use super::Activation;
+use super::elementwise;
+use super::group_norm::{self, Groups};
+
+/// Three tensors: an op's output with the statistics it saves, or three gradients.
+type Three<B> = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>);
+
+#[backend_extension(Flex, Autodiff)]
+pub(crate) trait FusedKernels: Backend {
+    /// `act(x)`, element-wise; `kind` is an [`Activation`] code.
+    fn fused_activation(x: FloatTensor<Self>, kind: u8) -> FloatTensor<Self>;
+    /// `act'(x) · grad`, element-wise.
+    fn fused_activation_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>, kind: u8) -> FloatTensor<Self>;
+    /// `act(GroupNorm(x))` on an NCHW map with per-channel `gamma`, `beta`: the output, and the
+    /// per-(sample, group) mean and 1/σ (`[N·G]` each) its backward reuses.
+    fn fused_group_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        groups: usize,
+        epsilon: f64,
+        kind: u8,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+    /// The gradients `(dx, dγ, dβ)` of [`fused_group_norm`](FusedKernels::fused_group_norm) for
+    /// the output gradient `grad`.
+    #[allow(clippy::too_many_arguments)]
+    fn fused_group_norm_backward(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        inv_std: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        groups: usize,
+        kind: u8,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+}
+
+/// A contiguous copy of `t` unless it already is contiguous from offset 0.
+fn contiguous(t: FlexTensor) -> FlexTensor {
+    if t.layout().is_contiguous() && t.layout().start_offset() == 0 { t } else { t.to_contiguous() }
+}
+
+/// A new contiguous f32 tensor of `shape` holding `values`.
+fn tensor(values: Vec<f32>, shape: Shape) -> FlexTensor {
+    FlexTensor::new(Bytes::from_elems(values), Layout::contiguous(shape), DType::F32)
+}
+
+/// The `[N, C, H·W]` grouping of an NCHW map (the caller, `super::fused_group_norm`, has
+/// checked the rank and that `groups` divides `C`).
+fn groups_of(x: &FlexTensor, groups: usize) -> Groups {
+    let dims = x.layout().shape().as_slice();
+    let (n, c) = (dims.first().copied().unwrap_or(0), dims.get(1).copied().unwrap_or(0));
+    let hw = dims.iter().skip(2).product();
+    Groups { n, c, hw, groups: groups.max(1) }
+}
+
+impl FusedKernels for Flex {
+    fn fused_activation(x: FlexTensor, kind: u8) -> FlexTensor {
+        let mut x = contiguous(x);
+        let n = x.layout().num_elements();
+        let f = Activation::from_code(kind).forward();
+        if let Some(buf) = x.try_storage_mut::<f32>() {
+            elementwise::map_inplace(&mut buf[..n], f);
+            return x;
+        }
+        let mut out = vec![0.0f32; n];
+        elementwise::map(&x.storage::<f32>()[..n], &mut out, f);
+        tensor(out, x.layout().shape().clone())
+    }
+
+    fn fused_activation_backward(x: FlexTensor, grad: FlexTensor, kind: u8) -> FlexTensor {
+        let x = contiguous(x);
+        let mut grad = contiguous(grad);
+        let n = x.layout().num_elements();
+        let f = Activation::from_code(kind).backward();
+        let xs = &x.storage::<f32>()[..n];
+        if let Some(buf) = grad.try_storage_mut::<f32>() {
+            elementwise::map2_inplace(xs, &mut buf[..n], f);
+            return grad;
+        }
+        let mut out = vec![0.0f32; n];
+        elementwise::map2(xs, &grad.storage::<f32>()[..n], &mut out, f);
+        tensor(out, x.layout().shape().clone())
+    }
+
+    fn fused_group_norm(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        groups: usize,
+        epsilon: f64,
+        kind: u8,
+    ) -> Three<Self> {
+        let (x, gamma, beta) = (contiguous(x), contiguous(gamma), contiguous(beta));
+        let shape = groups_of(&x, groups);
+        let mut y = vec![0.0f32; shape.len()];
+        let (mean, inv) = group_norm::forward(
+            shape,
+            &x.storage::<f32>()[..shape.len()],
+            &gamma.storage::<f32>()[..shape.c],
+            &beta.storage::<f32>()[..shape.c],
+            epsilon as f32,
+            &mut y,
+            Activation::from_code(kind).forward(),
+        );
+        let stats = Shape::new([shape.slabs()]);
+        (tensor(y, x.layout().shape().clone()), tensor(mean, stats.clone()), tensor(inv, stats))
+    }
+
+    fn fused_group_norm_backward(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        mean: FlexTensor,
+        inv_std: FlexTensor,
+        grad: FlexTensor,
+        groups: usize,
+        kind: u8,
+    ) -> Three<Self> {
+        let (x, gamma, beta) = (contiguous(x), contiguous(gamma), contiguous(beta));
+        let (mean, inv_std) = (contiguous(mean), contiguous(inv_std));
+        let shape = groups_of(&x, groups);
+        let len = shape.len();
+        let mut grad = contiguous(grad);
+        let run = |g: &mut [f32]| {
+            group_norm::backward(
+                shape,
+                &x.storage::<f32>()[..len],
+                &gamma.storage::<f32>()[..shape.c],
+                &beta.storage::<f32>()[..shape.c],
+                &mean.storage::<f32>()[..shape.slabs()],
+                &inv_std.storage::<f32>()[..shape.slabs()],
+                g,
+                Activation::from_code(kind).backward(),
+            )
+        };
+        let (dx, (dgamma, dbeta)) = match grad.try_storage_mut::<f32>() {
+            Some(buf) => {
+                let sums = run(&mut buf[..len]);
+                (grad, sums)
+            }
+            None => {
+                let mut g = grad.storage::<f32>()[..len].to_vec();
+                let sums = run(&mut g);
+                (tensor(g, x.layout().shape().clone()), sums)
+            }
+        };
+        let channels = Shape::new([shape.c]);
+        (dx, tensor(dgamma, channels.clone()), tensor(dbeta, channels))
+    }
+}
+
+/// The activation's backward step: the saved input and the activation code.
+#[derive(Debug)]
+struct FusedActivationBackward;
+
+impl<B: Backend + FusedKernels> Backward<B, 1> for FusedActivationBackward {
+    type State = (FloatTensor<B>, u8);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (x, kind) = ops.state;
+        unary::<B, _>(ops.parents, ops.node, grads, |grad| B::fused_activation_backward(x, grad, kind));
+    }
+}
+
+/// GroupNorm's backward step: the inputs, the statistics, the grouping and the activation.
+#[derive(Debug)]
+struct FusedGroupNormBackward;
+
+/// What [`FusedGroupNormBackward`] keeps: `x, γ, β, mean, 1/σ, groups, activation code`.
+type GroupNormState<B> = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, usize, u8);
+
+impl<B: Backend + FusedKernels> Backward<B, 3> for FusedGroupNormBackward {
+    type State = GroupNormState<B>;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (x, gamma, beta, mean, inv_std, groups, kind) = ops.state;
+        let grad = grads.consume::<B>(&ops.node);
+        let (dx, dgamma, dbeta) = B::fused_group_norm_backward(x, gamma, beta, mean, inv_std, grad, groups, kind);
+        let [px, pgamma, pbeta] = ops.parents;
+        for (parent, g) in [(px, dx), (pgamma, dgamma), (pbeta, dbeta)] {
+            if let Some(node) = parent {
+                grads.register::<B>(node.id, g);
+            }
+        }
+    }
+}
+
+impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff<B, C> {
+    fn fused_activation(x: FloatTensor<Self>, kind: u8) -> FloatTensor<Self> {
+        // Compute-bound: the backward keeps the input rather than recomputing anything.
+        match FusedActivationBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let input = x.into_primitive();
+                let state = (input.clone(), kind);
+                prep.finish(state, B::fused_activation(input, kind))
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::fused_activation(x.into_primitive(), kind)),
+        }
+    }
+
+    fn fused_activation_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>, kind: u8) -> FloatTensor<Self> {
+        // Not differentiated again (no second-order use in the policy): a constant result.
+        Self::from_inner(B::fused_activation_backward(x.into_primitive(), grad.into_primitive(), kind))
+    }
+
+    fn fused_group_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        groups: usize,
+        epsilon: f64,
+        kind: u8,
+    ) -> Three<Self> {
+        let prep = FusedGroupNormBackward.prepare::<C>([x.node(), gamma.node(), beta.node()]).compute_bound();
+        let (x, gamma, beta) = (x.into_primitive(), gamma.into_primitive(), beta.into_primitive());
+        match prep.stateful() {
+            OpsKind::Tracked(prep) => {
+                let (y, mean, inv) = B::fused_group_norm(x.clone(), gamma.clone(), beta.clone(), groups, epsilon, kind);
+                let state = (x, gamma, beta, mean.clone(), inv.clone(), groups, kind);
+                (prep.finish(state, y), Self::from_inner(mean), Self::from_inner(inv))
+            }
+            OpsKind::UnTracked(prep) => {
+                let (y, mean, inv) = B::fused_group_norm(x, gamma, beta, groups, epsilon, kind);
+                (prep.finish(y), Self::from_inner(mean), Self::from_inner(inv))
+            }
+        }
+    }
+
+    fn fused_group_norm_backward(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        inv_std: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        groups: usize,
+        kind: u8,
+    ) -> Three<Self> {
+        // A constant result, as the activation's backward above.
+        let (dx, dgamma, dbeta) = B::fused_group_norm_backward(
+            x.into_primitive(),
+            gamma.into_primitive(),
+            beta.into_primitive(),
+            mean.into_primitive(),
+            inv_std.into_primitive(),
+            grad.into_primitive(),
+            groups,
+            kind,
+        );
+        (Self::from_inner(dx), Self::from_inner(dgamma), Self::from_inner(dbeta))
+    }
+}

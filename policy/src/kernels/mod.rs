@@ -1,0 +1,149 @@
+//! Fused CPU kernels for the flex backend: the policy's activations (SiLU in the encoder, Mish in
+//! the UNet) and the encoder's GroupNorm-then-activation, each as one vectorised kernel forward
+//! and one backward, where Burn's composed forms take four to twenty single-threaded passes
+//! (burn-flex calls libm's `expf` per element, and every op is its own pass over memory).
+//!
+//! Each function here is the one way the model computes its activation: on a flex device with
+//! f32 data it runs the fused kernel ([`extension`], a Burn backend extension with its own
+//! backward), elsewhere (libtorch, CUDA) or when switched off with [`set_fused_kernels`] the
+//! composed Burn form. Both compute the same function: the composed form to f32 rounding, the
+//! kernel within a few ulp of it (`elementwise`'s and `group_norm`'s tests pin both against f64).
+
+mod elementwise;
+mod extension;
+mod group_norm;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use burn::backend::{Dispatch, DispatchDevice};
+use burn::nn::GroupNorm;
+use burn::tensor::{DType, Tensor};
+
+use extension::FusedKernels;
+
+/// The activation a fused kernel applies; its `u8` code crosses the backend-extension boundary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Activation {
+    /// No activation (a plain GroupNorm).
+    Identity,
+    /// SiLU, [`swish`].
+    Swish,
+    /// [`mish`].
+    Mish,
+}
+
+impl Activation {
+    fn code(self) -> u8 {
+        self as u8
+    }
+
+    /// The inverse of [`code`](Self::code); codes only ever come from `code`.
+    fn from_code(code: u8) -> Self {
+        match code {
+            1 => Self::Swish,
+            2 => Self::Mish,
+            _ => Self::Identity,
+        }
+    }
+
+    /// The scalar function, for the slice kernels.
+    fn forward(self) -> fn(f32) -> f32 {
+        match self {
+            Self::Identity => |x| x,
+            Self::Swish => elementwise::swish,
+            Self::Mish => elementwise::mish,
+        }
+    }
+
+    /// `(x, g) ↦ act'(x)·g`, for the slice kernels.
+    fn backward(self) -> fn(f32, f32) -> f32 {
+        match self {
+            Self::Identity => |_, g| g,
+            Self::Swish => elementwise::swish_grad,
+            Self::Mish => elementwise::mish_grad,
+        }
+    }
+
+    /// The activation on a tensor (fused where it can be).
+    pub(crate) fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
+        match self {
+            Self::Identity => x,
+            Self::Swish => swish(x),
+            Self::Mish => mish(x),
+        }
+    }
+}
+
+static FUSED: AtomicBool = AtomicBool::new(true);
+
+/// Turns the fused kernels on (the default) or off for the whole process; off, every activation
+/// takes the composed Burn form. For side-by-side benchmarks and for checking one against the
+/// other.
+pub fn set_fused_kernels(on: bool) {
+    FUSED.store(on, Ordering::Relaxed);
+}
+
+/// Whether the fused kernels are on (see [`set_fused_kernels`]).
+pub fn fused_kernels() -> bool {
+    FUSED.load(Ordering::Relaxed)
+}
+
+/// Whether `x` can take a fused kernel: kernels on, an f32 tensor on flex (plain or autodiff).
+fn on_flex_f32<const D: usize>(x: &Tensor<D>) -> bool {
+    fused_kernels() && x.dtype() == DType::F32 && matches!(x.device().inner().as_dispatch(), DispatchDevice::Flex(_))
+}
+
+fn fused<const D: usize>(x: Tensor<D>, kind: Activation) -> Tensor<D> {
+    Tensor::from_dispatch(Dispatch::fused_activation(x.into_dispatch(), kind.code()))
+}
+
+/// `act(gn(x))` on an NCHW map as one fused kernel each way, or `Err(x)` back where the kernel
+/// does not apply (kernels off, not flex f32, no affine parameters, or a channel count the
+/// groups do not divide), for the caller's composed form.
+pub(crate) fn fused_group_norm(gn: &GroupNorm, x: Tensor<4>, act: Activation) -> Result<Tensor<4>, Tensor<4>> {
+    let [_, c, _, _] = x.dims();
+    let (Some(gamma), Some(beta)) = (&gn.gamma, &gn.beta) else { return Err(x) };
+    if !on_flex_f32(&x) || gn.num_groups == 0 || c % gn.num_groups != 0 || gamma.dims() != [c] {
+        return Err(x);
+    }
+    let (y, _, _) = Dispatch::fused_group_norm(
+        x.into_dispatch(),
+        gamma.val().into_dispatch(),
+        beta.val().into_dispatch(),
+        gn.num_groups,
+        gn.epsilon,
+        act.code(),
+    );
+    Ok(Tensor::from_dispatch(y))
+}
+
+/// SiLU / swish, `x · σ(x)`.
+///
+/// The composed form is `x / (1 + exp(−x))` (four passes instead of `silu`'s branchy sigmoid);
+/// on an autodiff device its exponent is clamped at 80, since a pre-activation below −88 would
+/// give `exp(−x) = ∞` and a NaN gradient while changing the value by less than 1e-33.
+pub(crate) fn swish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    if on_flex_f32(&x) {
+        return fused(x, Activation::Swish);
+    }
+    let exponent = if x.device().is_autodiff() { x.clone().clamp_min(-80.0).neg() } else { x.clone().neg() };
+    x / exponent.exp().add_scalar(1.0)
+}
+
+/// Mish, `x · tanh(softplus(x))`.
+///
+/// The composed form is `x·n/(n + 2)` with `n = eˣ(eˣ + 2)`: the identity
+/// `tanh(ln(1 + e)) = ((1+e)² − 1)/((1+e)² + 1)` avoids flex's scalar `tanh` and `log1p`.
+/// Clamping its exponent at 20 is exact in f32 (n/(n+2) rounds to 1 there, as torch's softplus
+/// threshold gives) and keeps `n` finite, so the backward pass never sees `inf/inf`.
+pub(crate) fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    if on_flex_f32(&x) {
+        return fused(x, Activation::Mish);
+    }
+    let e = x.clone().clamp_max(20.0).exp();
+    let n = e.clone().add_scalar(2.0).mul(e);
+    x.mul(n.clone().div(n.add_scalar(2.0)))
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,144 @@
+//! The fused kernels against the composed Burn forms they replace, values and gradients, on
+//! flex: plain and autodiff, contiguous and strided inputs, shared and unique buffers.
+
+use burn::tensor::activation::silu;
+use burn::tensor::{Device, Distribution, Tensor};
+
+use super::{mish, set_fused_kernels, swish};
+
+/// Both switches of the process-wide flag are exercised in one test, so no two tests race on it.
+fn both<const D: usize>(f: impl Fn() -> Tensor<D>) -> (Vec<f32>, Vec<f32>) {
+    set_fused_kernels(false);
+    let composed = f().into_data().try_to_vec::<f32>().unwrap_or_default();
+    set_fused_kernels(true);
+    let fused = f().into_data().try_to_vec::<f32>().unwrap_or_default();
+    (composed, fused)
+}
+
+fn assert_close(what: &str, a: &[f32], b: &[f32], tol: f32) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    assert!(!a.is_empty(), "{what}: empty");
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!((x - y).abs() <= tol * x.abs().max(1.0), "{what}[{i}]: composed {x}, fused {y}");
+    }
+}
+
+#[test]
+fn fused_activations_equal_the_composed_forms_forward_and_backward() {
+    let device = Device::flex();
+    let x = Tensor::<4>::random([2, 3, 40, 41], Distribution::Normal(0.0, 4.0), &device);
+    // Extreme values too: far below −88 (where exp overflows) and above the Mish clamp.
+    let x = x.slice_assign(
+        [0..1, 0..1, 0..1, 0..4],
+        Tensor::<4>::from_floats([[[[-1000.0, -90.0, 25.0, 1000.0]]]], &device),
+    );
+    for (name, act) in [("swish", swish::<4> as fn(Tensor<4>) -> Tensor<4>), ("mish", mish::<4>)] {
+        // Plain device, contiguous.
+        let (c, f) = both(|| act(x.clone()));
+        assert_close(&format!("{name} plain"), &c, &f, 2e-6);
+        // A strided view (transposed), which the kernel must copy to contiguous first.
+        let (c, f) = both(|| act(x.clone().swap_dims(1, 3)));
+        assert_close(&format!("{name} strided"), &c, &f, 2e-6);
+        // Autodiff: value and the gradient of sum(act(x) · w).
+        let ad = device.clone().autodiff();
+        let w = Tensor::<4>::random([2, 3, 40, 41], Distribution::Normal(0.0, 1.0), &device);
+        let grad = || {
+            let xa = Tensor::<4>::from_data(x.to_data(), &ad).require_grad();
+            let y = act(xa.clone()) * Tensor::<4>::from_data(w.to_data(), &ad);
+            let grads = y.sum().backward();
+            xa.grad(&grads).map(|g| g.into_data().try_to_vec::<f32>().unwrap_or_default()).unwrap_or_default()
+        };
+        set_fused_kernels(false);
+        let gc = grad();
+        set_fused_kernels(true);
+        let gf = grad();
+        assert_close(&format!("{name} gradient"), &gc, &gf, 1e-5);
+        assert!(gf.iter().all(|g| g.is_finite()), "{name}: a non-finite gradient");
+    }
+}
+
+#[test]
+fn swish_matches_silu_and_has_finite_gradients() {
+    let dev = Device::flex();
+    let x = Tensor::<4>::random([2, 3, 8, 8], Distribution::Normal(0.0, 6.0), &dev);
+    assert!(max_rel(swish(x.clone()), silu(x)) < 1e-6);
+    // A very negative input gives a finite value within 1e-30 of the true −0 (the fused kernel's
+    // exp stops at e^−87.3, the smallest normal f32, rather than underflowing).
+    let v = swish(Tensor::<1>::from_floats([-200.0, -90.0, 90.0], &dev)).try_to_vec_as::<f32>().unwrap();
+    assert!(v[0].abs() < 1e-30 && v[1].abs() < 1e-30 && (v[2] - 90.0).abs() < 1e-4, "{v:?}");
+
+    let train = Device::flex().autodiff();
+    let x = Tensor::<1>::from_floats([-200.0, -90.0, -5.0, 0.0, 5.0, 200.0], &train).require_grad();
+    let y = swish(x.clone());
+    let grad = x.grad(&y.clone().sum().backward()).unwrap();
+    let values = y.try_to_vec_as::<f32>().unwrap();
+    let grads = grad.try_to_vec_as::<f32>().unwrap();
+    assert!(values.iter().chain(&grads).all(|v| v.is_finite()));
+    assert!(values[0].abs() < 1e-30 && (values[5] - 200.0).abs() < 1e-3);
+    // d/dx x·σ(x) at 0 is 1/2.
+    assert!((grads[3] - 0.5).abs() < 1e-6);
+}
+
+fn max_rel(a: Tensor<4>, b: Tensor<4>) -> f32 {
+    let (a, b) = (a.try_to_vec_as::<f32>().unwrap(), b.try_to_vec_as::<f32>().unwrap());
+    a.iter().zip(&b).map(|(x, y)| (x - y).abs() / (1.0 + y.abs())).fold(0.0, f32::max)
+}
+
+#[test]
+fn fused_group_norm_equals_the_composed_form_with_parameter_gradients() {
+    use burn::module::Param;
+    use burn::nn::GroupNormConfig;
+
+    use super::Activation;
+    use crate::encoder::ops::group_norm_then;
+
+    let device = Device::flex();
+    // 48 channels in 3 groups on a 9×10 map (large enough for the parallel path), a far-off mean.
+    let x = Tensor::<4>::random([3, 48, 9, 10], Distribution::Normal(25.0, 3.0), &device);
+    let w = Tensor::<4>::random([3, 48, 9, 10], Distribution::Normal(0.0, 1.0), &device);
+    let gamma = Tensor::<1>::random([48], Distribution::Normal(1.0, 0.3), &device);
+    let beta = Tensor::<1>::random([48], Distribution::Normal(0.0, 0.3), &device);
+    for act in [Activation::Identity, Activation::Swish, Activation::Mish] {
+        let run = |fused: bool, d: &Device| {
+            let leaf = |t: &Tensor<1>| {
+                let t = Tensor::<1>::from_data(t.to_data(), d);
+                if d.is_autodiff() { t.require_grad() } else { t }
+            };
+            let mut gn = GroupNormConfig::new(3, 48).with_epsilon(1e-5).init(d);
+            gn.gamma = Some(Param::from_tensor(leaf(&gamma)));
+            gn.beta = Some(Param::from_tensor(leaf(&beta)));
+            let xa = Tensor::<4>::from_data(x.to_data(), d);
+            let xa = if d.is_autodiff() { xa.require_grad() } else { xa };
+            set_fused_kernels(fused);
+            // A transposed-back view: the kernel must not assume a contiguous input.
+            let y = group_norm_then(&gn, xa.clone().swap_dims(2, 3).swap_dims(2, 3), act);
+            set_fused_kernels(true);
+            let value = y.clone().try_to_vec_as::<f32>().unwrap();
+            if !d.is_autodiff() {
+                return vec![value];
+            }
+            let grads = (y * Tensor::from_data(w.to_data(), d)).sum().backward();
+            let grad_of = |t: Option<Tensor<1>>| t.map(|t| t.try_to_vec_as::<f32>().unwrap()).unwrap_or_default();
+            let gx = xa.grad(&grads).map(|g| g.try_to_vec_as::<f32>().unwrap()).unwrap_or_default();
+            let gg = grad_of(gn.gamma.as_ref().and_then(|p| p.val().grad(&grads)));
+            let gb = grad_of(gn.beta.as_ref().and_then(|p| p.val().grad(&grads)));
+            vec![value, gx, gg, gb]
+        };
+        let (composed, fused) = (run(false, &device), run(true, &device));
+        assert_close(&format!("{act:?} plain"), &composed[0], &fused[0], 2e-5);
+        // The fused path is the one taken here (else the comparison above proves nothing), and
+        // a GroupNorm without affine parameters is handed back for the composed form.
+        let gn = GroupNormConfig::new(3, 48).init(&device);
+        assert!(super::fused_group_norm(&gn, x.clone(), act).is_ok());
+        let plain = GroupNormConfig::new(3, 48).with_affine(false).init(&device);
+        assert!(super::fused_group_norm(&plain, x.clone(), act).is_err());
+        let ad = device.clone().autodiff();
+        let (composed, fused) = (run(false, &ad), run(true, &ad));
+        for (what, c, f) in ["value", "dx", "dγ", "dβ"].iter().zip(&composed).zip(&fused).map(|((w, c), f)| (w, c, f))
+        {
+            // dγ and dβ sum 270 terms per sample and channel: a looser bound.
+            let tol = if *what == "value" { 2e-5 } else { 2e-4 };
+            assert_close(&format!("{act:?} {what}"), c, f, tol);
+        }
+    }
+}
