@@ -28,13 +28,15 @@ pub(crate) trait FusedKernels: Backend {
     fn fused_activation(x: FloatTensor<Self>, kind: u8) -> FloatTensor<Self>;
     /// `act'(x) · grad`, element-wise.
     fn fused_activation_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>, kind: u8) -> FloatTensor<Self>;
-    /// `act(GroupNorm(x))` on an NCHW map with per-channel `gamma`, `beta`: the output, and the
-    /// per-(sample, group) mean and 1/σ (`[N·G]` each) its backward reuses.
+    /// `act(GroupNorm(x))` with per-channel `gamma`, `beta` on an `[N, C, …]` map, or on an
+    /// `[N, …, C]` one when `channels_last`: the output, and the per-(sample, group) mean and
+    /// 1/σ (`[N·G]` each) its backward reuses.
     fn fused_group_norm(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         groups: usize,
+        channels_last: bool,
         epsilon: f64,
         kind: u8,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
@@ -49,6 +51,7 @@ pub(crate) trait FusedKernels: Backend {
         inv_std: FloatTensor<Self>,
         grad: FloatTensor<Self>,
         groups: usize,
+        channels_last: bool,
         kind: u8,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 }
@@ -63,13 +66,17 @@ fn tensor(values: Vec<f32>, shape: Shape) -> FlexTensor {
     FlexTensor::new(Bytes::from_elems(values), Layout::contiguous(shape), DType::F32)
 }
 
-/// The `[N, C, H·W]` grouping of an NCHW map (the caller, `super::fused_group_norm`, has
+/// The grouping of an `[N, C, …]` map, or of an `[N, …, C]` one (the callers in `super` have
 /// checked the rank and that `groups` divides `C`).
-fn groups_of(x: &FlexTensor, groups: usize) -> Groups {
+fn groups_of(x: &FlexTensor, groups: usize, channels_last: bool) -> Groups {
     let dims = x.layout().shape().as_slice();
-    let (n, c) = (dims.first().copied().unwrap_or(0), dims.get(1).copied().unwrap_or(0));
-    let hw = dims.iter().skip(2).product();
-    Groups { n, c, hw, groups: groups.max(1) }
+    let n = dims.first().copied().unwrap_or(0);
+    let (c, rest) = match (channels_last, dims.len()) {
+        (_, 0 | 1) => (0, &[][..]),
+        (false, _) => (dims[1], &dims[2..]),
+        (true, d) => (dims[d - 1], &dims[1..d - 1]),
+    };
+    Groups { n, c, hw: rest.iter().product(), groups: groups.max(1) }
 }
 
 impl FusedKernels for Flex {
@@ -106,13 +113,15 @@ impl FusedKernels for Flex {
         gamma: FlexTensor,
         beta: FlexTensor,
         groups: usize,
+        channels_last: bool,
         epsilon: f64,
         kind: u8,
     ) -> Three<Self> {
         let (x, gamma, beta) = (contiguous(x), contiguous(gamma), contiguous(beta));
-        let shape = groups_of(&x, groups);
+        let shape = groups_of(&x, groups, channels_last);
         let mut y = vec![0.0f32; shape.len()];
-        let (mean, inv) = group_norm::forward(
+        let forward = if channels_last { group_norm::forward_channels_last } else { group_norm::forward };
+        let (mean, inv) = forward(
             shape,
             &x.storage::<f32>()[..shape.len()],
             &gamma.storage::<f32>()[..shape.c],
@@ -133,15 +142,17 @@ impl FusedKernels for Flex {
         inv_std: FlexTensor,
         grad: FlexTensor,
         groups: usize,
+        channels_last: bool,
         kind: u8,
     ) -> Three<Self> {
         let (x, gamma, beta) = (contiguous(x), contiguous(gamma), contiguous(beta));
         let (mean, inv_std) = (contiguous(mean), contiguous(inv_std));
-        let shape = groups_of(&x, groups);
+        let shape = groups_of(&x, groups, channels_last);
         let len = shape.len();
         let mut grad = contiguous(grad);
+        let backward = if channels_last { group_norm::backward_channels_last } else { group_norm::backward };
         let run = |g: &mut [f32]| {
-            group_norm::backward(
+            backward(
                 shape,
                 &x.storage::<f32>()[..len],
                 &gamma.storage::<f32>()[..shape.c],
@@ -185,16 +196,19 @@ impl<B: Backend + FusedKernels> Backward<B, 1> for FusedActivationBackward {
 #[derive(Debug)]
 struct FusedGroupNormBackward;
 
-/// What [`FusedGroupNormBackward`] keeps: `x, γ, β, mean, 1/σ, groups, activation code`.
-type GroupNormState<B> = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, usize, u8);
+/// What [`FusedGroupNormBackward`] keeps: `x, γ, β, mean, 1/σ, (groups, channels last,
+/// activation code)`.
+type GroupNormState<B> =
+    (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, (usize, bool, u8));
 
 impl<B: Backend + FusedKernels> Backward<B, 3> for FusedGroupNormBackward {
     type State = GroupNormState<B>;
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let (x, gamma, beta, mean, inv_std, groups, kind) = ops.state;
+        let (x, gamma, beta, mean, inv_std, (groups, channels_last, kind)) = ops.state;
         let grad = grads.consume::<B>(&ops.node);
-        let (dx, dgamma, dbeta) = B::fused_group_norm_backward(x, gamma, beta, mean, inv_std, grad, groups, kind);
+        let (dx, dgamma, dbeta) =
+            B::fused_group_norm_backward(x, gamma, beta, mean, inv_std, grad, groups, channels_last, kind);
         let [px, pgamma, pbeta] = ops.parents;
         for (parent, g) in [(px, dx), (pgamma, dgamma), (pbeta, dbeta)] {
             if let Some(node) = parent {
@@ -227,6 +241,7 @@ impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         groups: usize,
+        channels_last: bool,
         epsilon: f64,
         kind: u8,
     ) -> Three<Self> {
@@ -234,12 +249,13 @@ impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff
         let (x, gamma, beta) = (x.into_primitive(), gamma.into_primitive(), beta.into_primitive());
         match prep.stateful() {
             OpsKind::Tracked(prep) => {
-                let (y, mean, inv) = B::fused_group_norm(x.clone(), gamma.clone(), beta.clone(), groups, epsilon, kind);
-                let state = (x, gamma, beta, mean.clone(), inv.clone(), groups, kind);
+                let (y, mean, inv) =
+                    B::fused_group_norm(x.clone(), gamma.clone(), beta.clone(), groups, channels_last, epsilon, kind);
+                let state = (x, gamma, beta, mean.clone(), inv.clone(), (groups, channels_last, kind));
                 (prep.finish(state, y), Self::from_inner(mean), Self::from_inner(inv))
             }
             OpsKind::UnTracked(prep) => {
-                let (y, mean, inv) = B::fused_group_norm(x, gamma, beta, groups, epsilon, kind);
+                let (y, mean, inv) = B::fused_group_norm(x, gamma, beta, groups, channels_last, epsilon, kind);
                 (prep.finish(y), Self::from_inner(mean), Self::from_inner(inv))
             }
         }
@@ -253,6 +269,7 @@ impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff
         inv_std: FloatTensor<Self>,
         grad: FloatTensor<Self>,
         groups: usize,
+        channels_last: bool,
         kind: u8,
     ) -> Three<Self> {
         // A constant result, as the activation's backward above.
@@ -264,6 +281,7 @@ impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff
             inv_std.into_primitive(),
             grad.into_primitive(),
             groups,
+            channels_last,
             kind,
         );
         (Self::from_inner(dx), Self::from_inner(dgamma), Self::from_inner(dbeta))

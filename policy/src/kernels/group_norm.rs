@@ -103,14 +103,14 @@ fn plane_backward<G: Fn(f32, f32) -> f32>(
     (s, sx)
 }
 
-/// Runs `f(slab index, x slab, out slab, aux slab)` over every (sample, group) slab, in
-/// parallel when the tensor is large; `aux` holds `aux_per_slab` results per slab.
-fn for_each_slab<T, F>(shape: Groups, x: &[f32], out: &mut [f32], aux: &mut [T], aux_per_slab: usize, f: F)
+/// Runs `f(slab index, x slab, out slab, aux slab)` over consecutive slabs of `slab` values (a
+/// (sample, group) channels-first, a sample channels-last), in parallel when the tensor is
+/// large; `aux` holds `aux_per_slab` results per slab.
+fn for_each_slab<T, F>(slab: usize, x: &[f32], out: &mut [f32], aux: &mut [T], aux_per_slab: usize, f: F)
 where
     T: Send,
     F: Fn(usize, &[f32], &mut [f32], &mut [T]) + Sync,
 {
-    let slab = shape.slab();
     if slab == 0 || aux_per_slab == 0 {
         return;
     }
@@ -120,7 +120,7 @@ where
             || f(i, x, out, aux),
         )
     };
-    if shape.len() <= CHUNK {
+    if x.len() <= CHUNK {
         x.chunks(slab).zip(out.chunks_mut(slab)).zip(aux.chunks_mut(aux_per_slab)).enumerate().for_each(run);
     } else {
         x.par_chunks(slab)
@@ -129,6 +129,20 @@ where
             .enumerate()
             .for_each(run);
     }
+}
+
+/// `(dγ, dβ)` from the per (sample, channel) `(Σ dz, Σ dz·x̂)`, summed over samples in order
+/// (so the result does not depend on the thread count).
+fn parameter_gradients(sums: &[(f32, f32)], c: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut dgamma = vec![0.0f32; c];
+    let mut dbeta = vec![0.0f32; c];
+    for sample in sums.chunks(c.max(1)) {
+        for (ch, &(s, sx)) in sample.iter().enumerate() {
+            dbeta[ch] += s;
+            dgamma[ch] += sx;
+        }
+    }
+    (dgamma, dbeta)
 }
 
 /// `y = act((x − mean)/σ · γ + β)` per group; returns the per-slab `(mean, 1/σ)` that the
@@ -147,7 +161,7 @@ pub(crate) fn forward<A: Fn(f32) -> f32 + Copy + Sync>(
     let (cpg, hw, groups) = (shape.channels_per_group(), shape.hw, shape.groups);
     let m = shape.slab() as f32;
     let mut stats = vec![(0.0f32, 0.0f32); shape.slabs()];
-    for_each_slab(shape, x, y, &mut stats, 1, |i, x, y, stats| {
+    for_each_slab(shape.slab(), x, y, &mut stats, 1, |i, x, y, stats| {
         let mean = sum(x) / m;
         let inv = 1.0 / (sum_sq_centred(x, mean) / m + epsilon).sqrt();
         let first = (i % groups) * cpg;
@@ -186,7 +200,7 @@ pub(crate) fn backward<G: Fn(f32, f32) -> f32 + Copy + Sync>(
     // Per (sample, channel) sums, reduced over samples at the end (deterministic order).
     let mut sums = vec![(0.0f32, 0.0f32); shape.n * shape.c];
     // `g` is both read and written: it goes in as the output slab, with `x` alongside.
-    for_each_slab(shape, x, g, &mut sums, cpg, |i, x, g, channel| {
+    for_each_slab(shape.slab(), x, g, &mut sums, cpg, |i, x, g, channel| {
         let (mu, inv) = (mean[i], inv_std[i]);
         let first = (i % groups) * cpg;
         let (mut m1, mut m2) = (0.0f32, 0.0f32);
@@ -207,15 +221,112 @@ pub(crate) fn backward<G: Fn(f32, f32) -> f32 + Copy + Sync>(
             }
         }
     });
-    let mut dgamma = vec![0.0f32; shape.c];
-    let mut dbeta = vec![0.0f32; shape.c];
-    for sample in sums.chunks(shape.c.max(1)) {
-        for (ch, &(s, sx)) in sample.iter().enumerate() {
-            dbeta[ch] += s;
-            dgamma[ch] += sx;
+    parameter_gradients(&sums, shape.c)
+}
+
+/// [`forward`] on a channels-last map `[N, T, C]` (`shape.hw` is `T`), the UNet's layout: a
+/// group is a block of columns, so the sums run down the rows per channel (vectorised across
+/// channels) and are then added per group.
+pub(crate) fn forward_channels_last<A: Fn(f32) -> f32 + Copy + Sync>(
+    shape: Groups,
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    epsilon: f32,
+    y: &mut [f32],
+    act: A,
+) -> (Vec<f32>, Vec<f32>) {
+    debug_assert!(x.len() == shape.len() && y.len() == shape.len());
+    debug_assert!(gamma.len() == shape.c && beta.len() == shape.c);
+    let (c, cpg, groups) = (shape.c, shape.channels_per_group(), shape.groups);
+    let m = shape.slab() as f32;
+    let mut stats = vec![(0.0f32, 0.0f32); shape.slabs()];
+    for_each_slab(shape.hw * c, x, y, &mut stats, groups, |_, x, y, stats| {
+        let mut column = vec![0.0f32; c];
+        for row in x.chunks_exact(c) {
+            for (s, v) in column.iter_mut().zip(row) {
+                *s += v;
+            }
         }
-    }
-    (dgamma, dbeta)
+        let mut mean = vec![0.0f32; c];
+        for (g, block) in mean.chunks_mut(cpg).enumerate() {
+            block.fill(column[g * cpg..(g + 1) * cpg].iter().sum::<f32>() / m);
+        }
+        column.fill(0.0);
+        for row in x.chunks_exact(c) {
+            for ((s, v), mu) in column.iter_mut().zip(row).zip(&mean) {
+                let d = v - mu;
+                *s = d.mul_add(d, *s);
+            }
+        }
+        // Per channel: the scale 1/σ·γ (the column sums are done with; reuse their buffer).
+        for (g, stat) in stats.iter_mut().enumerate() {
+            let inv = 1.0 / (column[g * cpg..(g + 1) * cpg].iter().sum::<f32>() / m + epsilon).sqrt();
+            *stat = (mean[g * cpg], inv);
+            for (a, gm) in column[g * cpg..(g + 1) * cpg].iter_mut().zip(&gamma[g * cpg..(g + 1) * cpg]) {
+                *a = inv * gm;
+            }
+        }
+        for (out, row) in y.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+            for ((((o, v), mu), a), b) in out.iter_mut().zip(row).zip(&mean).zip(&column).zip(beta) {
+                *o = act((v - mu).mul_add(*a, *b));
+            }
+        }
+    });
+    stats.into_iter().unzip()
+}
+
+/// [`backward`] on a channels-last map `[N, T, C]`, as [`forward_channels_last`].
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn backward_channels_last<G: Fn(f32, f32) -> f32 + Copy + Sync>(
+    shape: Groups,
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    mean: &[f32],
+    inv_std: &[f32],
+    g: &mut [f32],
+    act_grad: G,
+) -> (Vec<f32>, Vec<f32>) {
+    debug_assert!(x.len() == shape.len() && g.len() == shape.len());
+    debug_assert!(mean.len() == shape.slabs() && inv_std.len() == shape.slabs());
+    let (c, cpg, groups) = (shape.c, shape.channels_per_group(), shape.groups);
+    let m = shape.slab() as f32;
+    let mut sums = vec![(0.0f32, 0.0f32); shape.n * c];
+    for_each_slab(shape.hw * c, x, g, &mut sums, c, |i, x, g, channel| {
+        // Per channel: the group's mean and 1/σ.
+        let expand = |v: &[f32]| (0..c).map(|ch| v[i * groups + ch / cpg]).collect::<Vec<f32>>();
+        let (mu, inv) = (expand(mean), expand(inv_std));
+        let (mut s, mut sx) = (vec![0.0f32; c], vec![0.0f32; c]);
+        for (grow, row) in g.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+            for ch in 0..c {
+                let xhat = (row[ch] - mu[ch]) * inv[ch];
+                let dz = act_grad(xhat.mul_add(gamma[ch], beta[ch]), grow[ch]);
+                grow[ch] = dz;
+                s[ch] += dz;
+                sx[ch] = dz.mul_add(xhat, sx[ch]);
+            }
+        }
+        // Per group: mean(γ·dz) and mean(γ·dz·x̂), spread back over the group's channels.
+        let (mut m1, mut m2) = (vec![0.0f32; c], vec![0.0f32; c]);
+        for gi in 0..groups {
+            let block = gi * cpg..(gi + 1) * cpg;
+            let a = block.clone().map(|ch| gamma[ch] * s[ch]).sum::<f32>() / m;
+            let b = block.clone().map(|ch| gamma[ch] * sx[ch]).sum::<f32>() / m;
+            m1[block.clone()].fill(a);
+            m2[block].fill(b);
+        }
+        for (grow, row) in g.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+            for ch in 0..c {
+                let xhat = (row[ch] - mu[ch]) * inv[ch];
+                grow[ch] = inv[ch] * (gamma[ch] * grow[ch] - m1[ch] - xhat * m2[ch]);
+            }
+        }
+        for (out, (a, b)) in channel.iter_mut().zip(s.into_iter().zip(sx)) {
+            *out = (a, b);
+        }
+    });
+    parameter_gradients(&sums, c)
 }
 
 #[cfg(test)]
@@ -320,6 +431,44 @@ mod tests {
                     dbeta[ch]
                 );
             }
+        }
+    }
+
+    #[test]
+    fn channels_last_equals_channels_first_transposed() {
+        use super::super::elementwise::{mish, mish_grad};
+        for shape in [Groups { n: 2, c: 8, hw: 8, groups: 2 }, Groups { n: 8, c: 256, hw: 8, groups: 8 }] {
+            let (n, c, t) = (shape.n, shape.c, shape.hw);
+            let x_last = values(shape.len(), 5, 2.0, 0.5);
+            let g_last = values(shape.len(), 6, 1.0, 0.0);
+            let gamma = values(c, 7, 0.5, 1.0);
+            let beta = values(c, 8, 0.5, 0.0);
+            // [N, T, C] → [N, C, T].
+            let first = |v: &[f32]| {
+                let mut out = vec![0.0; v.len()];
+                for (b, ti, ch) in (0..n).flat_map(|b| (0..t).flat_map(move |ti| (0..c).map(move |ch| (b, ti, ch)))) {
+                    out[b * c * t + ch * t + ti] = v[b * t * c + ti * c + ch];
+                }
+                out
+            };
+            let (mut y_last, mut y_first) = (vec![0.0; shape.len()], vec![0.0; shape.len()]);
+            let (m_l, i_l) = forward_channels_last(shape, &x_last, &gamma, &beta, 1e-5, &mut y_last, mish);
+            let (m_f, i_f) = forward(shape, &first(&x_last), &gamma, &beta, 1e-5, &mut y_first, mish);
+            let close = |a: &[f32], b: &[f32], tol: f32, what: &str| {
+                for (i, (p, q)) in a.iter().zip(b).enumerate() {
+                    assert!((p - q).abs() <= tol * q.abs().max(1.0), "{what}[{i}]: {p} against {q}");
+                }
+            };
+            close(&first(&y_last), &y_first, 1e-5, "y");
+            close(&m_l, &m_f, 1e-5, "mean");
+            close(&i_l, &i_f, 1e-5, "1/σ");
+            let (mut dx_last, mut dx_first) = (g_last.clone(), first(&g_last));
+            let (dg_l, db_l) =
+                backward_channels_last(shape, &x_last, &gamma, &beta, &m_l, &i_l, &mut dx_last, mish_grad);
+            let (dg_f, db_f) = backward(shape, &first(&x_last), &gamma, &beta, &m_f, &i_f, &mut dx_first, mish_grad);
+            close(&first(&dx_last), &dx_first, 1e-4, "dx");
+            close(&dg_l, &dg_f, 1e-4, "dγ");
+            close(&db_l, &db_f, 1e-4, "dβ");
         }
     }
 }

@@ -77,8 +77,8 @@ impl Activation {
 static FUSED: AtomicBool = AtomicBool::new(true);
 
 /// Turns the fused kernels on (the default) or off for the whole process; off, every activation
-/// takes the composed Burn form. For side-by-side benchmarks and for checking one against the
-/// other.
+/// and GroupNorm takes the composed Burn form. For side-by-side benchmarks; tests compare the two
+/// forms directly instead, since flipping a process-wide switch would race with other tests.
 pub fn set_fused_kernels(on: bool) {
     FUSED.store(on, Ordering::Relaxed);
 }
@@ -101,7 +101,27 @@ fn fused<const D: usize>(x: Tensor<D>, kind: Activation) -> Tensor<D> {
 /// does not apply (kernels off, not flex f32, no affine parameters, or a channel count the
 /// groups do not divide), for the caller's composed form.
 pub(crate) fn fused_group_norm(gn: &GroupNorm, x: Tensor<4>, act: Activation) -> Result<Tensor<4>, Tensor<4>> {
-    let [_, c, _, _] = x.dims();
+    let c = x.dims()[1];
+    fused_group_norm_any(gn, x, c, false, act)
+}
+
+/// [`fused_group_norm`] on a channels-last `[N, T, C]` map (the UNet's layout).
+pub(crate) fn fused_group_norm_channels_last(
+    gn: &GroupNorm,
+    x: Tensor<3>,
+    act: Activation,
+) -> Result<Tensor<3>, Tensor<3>> {
+    let c = x.dims()[2];
+    fused_group_norm_any(gn, x, c, true, act)
+}
+
+fn fused_group_norm_any<const D: usize>(
+    gn: &GroupNorm,
+    x: Tensor<D>,
+    c: usize,
+    channels_last: bool,
+    act: Activation,
+) -> Result<Tensor<D>, Tensor<D>> {
     let (Some(gamma), Some(beta)) = (&gn.gamma, &gn.beta) else { return Err(x) };
     if !on_flex_f32(&x) || gn.num_groups == 0 || c % gn.num_groups != 0 || gamma.dims() != [c] {
         return Err(x);
@@ -111,6 +131,7 @@ pub(crate) fn fused_group_norm(gn: &GroupNorm, x: Tensor<4>, act: Activation) ->
         gamma.val().into_dispatch(),
         beta.val().into_dispatch(),
         gn.num_groups,
+        channels_last,
         gn.epsilon,
         act.code(),
     );
@@ -123,9 +144,11 @@ pub(crate) fn fused_group_norm(gn: &GroupNorm, x: Tensor<4>, act: Activation) ->
 /// on an autodiff device its exponent is clamped at 80, since a pre-activation below −88 would
 /// give `exp(−x) = ∞` and a NaN gradient while changing the value by less than 1e-33.
 pub(crate) fn swish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    if on_flex_f32(&x) {
-        return fused(x, Activation::Swish);
-    }
+    if on_flex_f32(&x) { fused(x, Activation::Swish) } else { composed_swish(x) }
+}
+
+/// [`swish`] from Burn ops.
+fn composed_swish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let exponent = if x.device().is_autodiff() { x.clone().clamp_min(-80.0).neg() } else { x.clone().neg() };
     x / exponent.exp().add_scalar(1.0)
 }
@@ -137,9 +160,11 @@ pub(crate) fn swish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 /// Clamping its exponent at 20 is exact in f32 (n/(n+2) rounds to 1 there, as torch's softplus
 /// threshold gives) and keeps `n` finite, so the backward pass never sees `inf/inf`.
 pub(crate) fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    if on_flex_f32(&x) {
-        return fused(x, Activation::Mish);
-    }
+    if on_flex_f32(&x) { fused(x, Activation::Mish) } else { composed_mish(x) }
+}
+
+/// [`mish`] from Burn ops.
+fn composed_mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let e = x.clone().clamp_max(20.0).exp();
     let n = e.clone().add_scalar(2.0).mul(e);
     x.mul(n.clone().div(n.add_scalar(2.0)))

@@ -4,16 +4,7 @@
 use burn::tensor::activation::silu;
 use burn::tensor::{Device, Distribution, Tensor};
 
-use super::{mish, set_fused_kernels, swish};
-
-/// Both switches of the process-wide flag are exercised in one test, so no two tests race on it.
-fn both<const D: usize>(f: impl Fn() -> Tensor<D>) -> (Vec<f32>, Vec<f32>) {
-    set_fused_kernels(false);
-    let composed = f().into_data().try_to_vec::<f32>().unwrap_or_default();
-    set_fused_kernels(true);
-    let fused = f().into_data().try_to_vec::<f32>().unwrap_or_default();
-    (composed, fused)
-}
+use super::{composed_mish, composed_swish, mish, swish};
 
 fn assert_close(what: &str, a: &[f32], b: &[f32], tol: f32) {
     assert_eq!(a.len(), b.len(), "{what}: lengths");
@@ -32,26 +23,26 @@ fn fused_activations_equal_the_composed_forms_forward_and_backward() {
         [0..1, 0..1, 0..1, 0..4],
         Tensor::<4>::from_floats([[[[-1000.0, -90.0, 25.0, 1000.0]]]], &device),
     );
-    for (name, act) in [("swish", swish::<4> as fn(Tensor<4>) -> Tensor<4>), ("mish", mish::<4>)] {
+    type Act = fn(Tensor<4>) -> Tensor<4>;
+    let pairs: [(&str, Act, Act); 2] =
+        [("swish", swish::<4>, composed_swish::<4>), ("mish", mish::<4>, composed_mish::<4>)];
+    for (name, fused, composed) in pairs {
+        let values = |t: Tensor<4>| t.try_to_vec_as::<f32>().unwrap();
         // Plain device, contiguous.
-        let (c, f) = both(|| act(x.clone()));
-        assert_close(&format!("{name} plain"), &c, &f, 2e-6);
+        assert_close(&format!("{name} plain"), &values(composed(x.clone())), &values(fused(x.clone())), 2e-6);
         // A strided view (transposed), which the kernel must copy to contiguous first.
-        let (c, f) = both(|| act(x.clone().swap_dims(1, 3)));
-        assert_close(&format!("{name} strided"), &c, &f, 2e-6);
-        // Autodiff: value and the gradient of sum(act(x) · w).
+        let t = || x.clone().swap_dims(1, 3);
+        assert_close(&format!("{name} strided"), &values(composed(t())), &values(fused(t())), 2e-6);
+        // Autodiff: the gradient of sum(act(x) · w).
         let ad = device.clone().autodiff();
         let w = Tensor::<4>::random([2, 3, 40, 41], Distribution::Normal(0.0, 1.0), &device);
-        let grad = || {
+        let grad = |act: Act| {
             let xa = Tensor::<4>::from_data(x.to_data(), &ad).require_grad();
             let y = act(xa.clone()) * Tensor::<4>::from_data(w.to_data(), &ad);
             let grads = y.sum().backward();
-            xa.grad(&grads).map(|g| g.into_data().try_to_vec::<f32>().unwrap_or_default()).unwrap_or_default()
+            xa.grad(&grads).map(values).unwrap_or_default()
         };
-        set_fused_kernels(false);
-        let gc = grad();
-        set_fused_kernels(true);
-        let gf = grad();
+        let (gc, gf) = (grad(composed), grad(fused));
         assert_close(&format!("{name} gradient"), &gc, &gf, 1e-5);
         assert!(gf.iter().all(|g| g.is_finite()), "{name}: a non-finite gradient");
     }
@@ -90,7 +81,7 @@ fn fused_group_norm_equals_the_composed_form_with_parameter_gradients() {
     use burn::nn::GroupNormConfig;
 
     use super::Activation;
-    use crate::encoder::ops::group_norm_then;
+    use crate::encoder::ops::group_norm;
 
     let device = Device::flex();
     // 48 channels in 3 groups on a 9×10 map (large enough for the parallel path), a far-off mean.
@@ -109,10 +100,18 @@ fn fused_group_norm_equals_the_composed_form_with_parameter_gradients() {
             gn.beta = Some(Param::from_tensor(leaf(&beta)));
             let xa = Tensor::<4>::from_data(x.to_data(), d);
             let xa = if d.is_autodiff() { xa.require_grad() } else { xa };
-            set_fused_kernels(fused);
             // A transposed-back view: the kernel must not assume a contiguous input.
-            let y = group_norm_then(&gn, xa.clone().swap_dims(2, 3).swap_dims(2, 3), act);
-            set_fused_kernels(true);
+            let input = xa.clone().swap_dims(2, 3).swap_dims(2, 3);
+            let y = if fused {
+                super::fused_group_norm(&gn, input, act).expect("the fused path applies on flex")
+            } else {
+                let y = group_norm(&gn, input);
+                match act {
+                    Activation::Identity => y,
+                    Activation::Swish => composed_swish(y),
+                    Activation::Mish => composed_mish(y),
+                }
+            };
             let value = y.clone().try_to_vec_as::<f32>().unwrap();
             if !d.is_autodiff() {
                 return vec![value];
@@ -126,19 +125,50 @@ fn fused_group_norm_equals_the_composed_form_with_parameter_gradients() {
         };
         let (composed, fused) = (run(false, &device), run(true, &device));
         assert_close(&format!("{act:?} plain"), &composed[0], &fused[0], 2e-5);
-        // The fused path is the one taken here (else the comparison above proves nothing), and
-        // a GroupNorm without affine parameters is handed back for the composed form.
-        let gn = GroupNormConfig::new(3, 48).init(&device);
-        assert!(super::fused_group_norm(&gn, x.clone(), act).is_ok());
+        // A GroupNorm without affine parameters is handed back for the composed form.
         let plain = GroupNormConfig::new(3, 48).with_affine(false).init(&device);
         assert!(super::fused_group_norm(&plain, x.clone(), act).is_err());
         let ad = device.clone().autodiff();
         let (composed, fused) = (run(false, &ad), run(true, &ad));
-        for (what, c, f) in ["value", "dx", "dγ", "dβ"].iter().zip(&composed).zip(&fused).map(|((w, c), f)| (w, c, f))
-        {
+        for ((what, c), f) in ["value", "dx", "dγ", "dβ"].iter().zip(&composed).zip(&fused) {
             // dγ and dβ sum 270 terms per sample and channel: a looser bound.
             let tol = if *what == "value" { 2e-5 } else { 2e-4 };
             assert_close(&format!("{act:?} {what}"), c, f, tol);
         }
+    }
+}
+
+#[test]
+fn fused_channels_last_group_norm_equals_the_unet_composed_form() {
+    use burn::module::Param;
+    use burn::nn::GroupNormConfig;
+
+    use super::{Activation, fused_group_norm_channels_last};
+    use crate::unet::conv::group_norm;
+
+    let device = Device::flex().autodiff();
+    // The UNet's shape at one sample × 8 candidates: [8, T = 8, C = 256], 8 groups.
+    let x = Tensor::<3>::random([8, 8, 256], Distribution::Normal(0.5, 2.0), &device).require_grad();
+    let w = Tensor::<3>::random([8, 8, 256], Distribution::Normal(0.0, 1.0), &device);
+    let mut gn = GroupNormConfig::new(8, 256).init(&device);
+    gn.gamma = Some(Param::from_tensor(Tensor::random([256], Distribution::Normal(1.0, 0.3), &device).require_grad()));
+    gn.beta = Some(Param::from_tensor(Tensor::random([256], Distribution::Normal(0.0, 0.3), &device).require_grad()));
+    let run = |fused: bool| {
+        let y = if fused {
+            fused_group_norm_channels_last(&gn, x.clone(), Activation::Mish).expect("the fused path applies")
+        } else {
+            composed_mish(group_norm(&gn, x.clone()))
+        };
+        let value = y.clone().try_to_vec_as::<f32>().unwrap();
+        let grads = (y * w.clone()).sum().backward();
+        let vec = |t: Option<Tensor<1>>| t.map(|t| t.try_to_vec_as::<f32>().unwrap()).unwrap_or_default();
+        let gx = x.grad(&grads).map(|g| g.try_to_vec_as::<f32>().unwrap()).unwrap_or_default();
+        let gg = vec(gn.gamma.as_ref().and_then(|p| p.val().grad(&grads)));
+        let gb = vec(gn.beta.as_ref().and_then(|p| p.val().grad(&grads)));
+        [value, gx, gg, gb]
+    };
+    let (composed, fused) = (run(false), run(true));
+    for ((what, c), f) in ["value", "dx", "dγ", "dβ"].iter().zip(&composed).zip(&fused) {
+        assert_close(what, c, f, if *what == "value" { 2e-5 } else { 2e-4 });
     }
 }

@@ -7,7 +7,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use super::conv::{TapConv1d, TapConvTranspose1d, group_norm, matmul_rows};
 use crate::config::UnetConfig;
-use crate::kernels::mish;
+use crate::kernels::{Activation, fused_group_norm_channels_last, mish};
 
 /// diffusion_policy's `SinusoidalPosEmb(dim)`: the noise-level ("timestep") embedding.
 ///
@@ -118,7 +118,10 @@ impl Conv1dBlock {
     ///
     /// - `x`: `[B, T, i]` → `[B, T, o]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        mish(group_norm(&self.norm, self.conv.forward(x)))
+        match fused_group_norm_channels_last(&self.norm, self.conv.forward(x), Activation::Mish) {
+            Ok(y) => y,
+            Err(x) => mish(group_norm(&self.norm, x)),
+        }
     }
 }
 

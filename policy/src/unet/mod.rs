@@ -55,7 +55,7 @@
 //! The heads' mapping is in [`crate::heads`].
 
 mod blocks;
-mod conv;
+pub(crate) mod conv;
 mod film;
 #[cfg(test)]
 mod parity_tests;
