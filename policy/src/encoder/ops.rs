@@ -164,8 +164,9 @@ fn explicit_padding(conv: &Conv2d) -> Option<[usize; 4]> {
     }
 }
 
-/// A depthwise conv (`groups == C_in == C_out`); on small maps as [`depthwise_dense`] or
-/// [`depthwise_side_by_side`].
+/// A depthwise conv (`groups == C_in == C_out`): on flex one fused direct kernel each way
+/// (`kernels::fused_depthwise`); elsewhere, on small maps, as [`depthwise_dense`] or
+/// [`depthwise_side_by_side`], by the rule below.
 ///
 /// The direct kernel costs a few hundred ns per (sample, channel) plane plus the taps, which
 /// dominates on the 6×6 and 3×3 maps, and its backward (a transposed conv, and a loop over the
@@ -181,8 +182,12 @@ fn explicit_padding(conv: &Conv2d) -> Option<[usize; 4]> {
 /// - training: dense up to 6×6 maps (4–10× faster), 12×12 from 16 samples (≈ 20 %); else
 ///   direct.
 pub(crate) fn depthwise(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    let [n, _, h, w] = x.dims();
     let Some(padding) = explicit_padding(conv) else { return conv.forward(x) };
+    let x = match kernels::fused_depthwise(conv, x, padding) {
+        Ok(y) => return y,
+        Err(x) => x,
+    };
+    let [n, _, h, w] = x.dims();
     let [ho, wo] = conv_out_size(conv, [h, w], padding);
     let pairs = h * w * ho * wo;
     let [kh, kw] = conv.kernel_size;

@@ -16,6 +16,7 @@ use burn::backend::{Autodiff, AutodiffBackend, Backend, Flex, backend_extension}
 use burn::tensor::{Bytes, DType, Shape};
 
 use super::Activation;
+use super::depthwise::{self, Depthwise};
 use super::elementwise;
 use super::group_norm::{self, Groups};
 
@@ -53,6 +54,22 @@ pub(crate) trait FusedKernels: Backend {
         groups: usize,
         channels_last: bool,
         kind: u8,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+    /// A depthwise conv of the NCHW map `x` (the geometry `d` matches its shape), `weight`
+    /// `[C, 1, kh, kw]`, `bias` `[C]`.
+    fn fused_depthwise(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        d: Depthwise,
+    ) -> FloatTensor<Self>;
+    /// The gradients `(dx, dweight, dbias)` of [`fused_depthwise`](FusedKernels::fused_depthwise)
+    /// for the output gradient `grad`.
+    fn fused_depthwise_backward(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        d: Depthwise,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 }
 
@@ -177,6 +194,38 @@ impl FusedKernels for Flex {
         let channels = Shape::new([shape.c]);
         (dx, tensor(dgamma, channels.clone()), tensor(dbeta, channels))
     }
+
+    fn fused_depthwise(x: FlexTensor, weight: FlexTensor, bias: FlexTensor, d: Depthwise) -> FlexTensor {
+        let (x, weight, bias) = (contiguous(x), contiguous(weight), contiguous(bias));
+        let [ho, wo] = d.output().unwrap_or([0, 0]);
+        let mut y = vec![0.0f32; d.n * d.c * ho * wo];
+        let taps = d.kernel[0] * d.kernel[1];
+        depthwise::forward(
+            d,
+            &x.storage::<f32>()[..d.n * d.c * d.h * d.w],
+            &weight.storage::<f32>()[..d.c * taps],
+            &bias.storage::<f32>()[..d.c],
+            &mut y,
+        );
+        tensor(y, Shape::new([d.n, d.c, ho, wo]))
+    }
+
+    fn fused_depthwise_backward(x: FlexTensor, weight: FlexTensor, grad: FlexTensor, d: Depthwise) -> Three<Self> {
+        let (x, weight, grad) = (contiguous(x), contiguous(weight), contiguous(grad));
+        let [ho, wo] = d.output().unwrap_or([0, 0]);
+        let taps = d.kernel[0] * d.kernel[1];
+        let (dx, dweight, dbias) = depthwise::backward(
+            d,
+            &x.storage::<f32>()[..d.n * d.c * d.h * d.w],
+            &weight.storage::<f32>()[..d.c * taps],
+            &grad.storage::<f32>()[..d.n * d.c * ho * wo],
+        );
+        (
+            tensor(dx, Shape::new([d.n, d.c, d.h, d.w])),
+            tensor(dweight, Shape::new([d.c, 1, d.kernel[0], d.kernel[1]])),
+            tensor(dbias, Shape::new([d.c])),
+        )
+    }
 }
 
 /// The activation's backward step: the saved input and the activation code.
@@ -211,6 +260,26 @@ impl<B: Backend + FusedKernels> Backward<B, 3> for FusedGroupNormBackward {
             B::fused_group_norm_backward(x, gamma, beta, mean, inv_std, grad, groups, channels_last, kind);
         let [px, pgamma, pbeta] = ops.parents;
         for (parent, g) in [(px, dx), (pgamma, dgamma), (pbeta, dbeta)] {
+            if let Some(node) = parent {
+                grads.register::<B>(node.id, g);
+            }
+        }
+    }
+}
+
+/// The depthwise conv's backward step: the input, the weights and the geometry.
+#[derive(Debug)]
+struct FusedDepthwiseBackward;
+
+impl<B: Backend + FusedKernels> Backward<B, 3> for FusedDepthwiseBackward {
+    type State = (FloatTensor<B>, FloatTensor<B>, Depthwise);
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (x, weight, d) = ops.state;
+        let grad = grads.consume::<B>(&ops.node);
+        let (dx, dweight, dbias) = B::fused_depthwise_backward(x, weight, grad, d);
+        let [px, pweight, pbias] = ops.parents;
+        for (parent, g) in [(px, dx), (pweight, dweight), (pbias, dbias)] {
             if let Some(node) = parent {
                 grads.register::<B>(node.id, g);
             }
@@ -285,5 +354,33 @@ impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff
             kind,
         );
         (Self::from_inner(dx), Self::from_inner(dgamma), Self::from_inner(dbeta))
+    }
+
+    fn fused_depthwise(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        d: Depthwise,
+    ) -> FloatTensor<Self> {
+        let prep = FusedDepthwiseBackward.prepare::<C>([x.node(), weight.node(), bias.node()]).compute_bound();
+        let (x, weight, bias) = (x.into_primitive(), weight.into_primitive(), bias.into_primitive());
+        match prep.stateful() {
+            OpsKind::Tracked(prep) => {
+                let y = B::fused_depthwise(x.clone(), weight.clone(), bias, d);
+                prep.finish((x, weight, d), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::fused_depthwise(x, weight, bias, d)),
+        }
+    }
+
+    fn fused_depthwise_backward(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        d: Depthwise,
+    ) -> Three<Self> {
+        let (dx, dweight, dbias) =
+            B::fused_depthwise_backward(x.into_primitive(), weight.into_primitive(), grad.into_primitive(), d);
+        (Self::from_inner(dx), Self::from_inner(dweight), Self::from_inner(dbias))
     }
 }

@@ -9,6 +9,7 @@
 //! composed Burn form. Both compute the same function: the composed form to f32 rounding, the
 //! kernel within a few ulp of it (`elementwise`'s and `group_norm`'s tests pin both against f64).
 
+mod depthwise;
 mod elementwise;
 mod extension;
 mod group_norm;
@@ -17,6 +18,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use burn::backend::{Dispatch, DispatchDevice};
 use burn::nn::GroupNorm;
+use burn::nn::conv::Conv2d;
 use burn::tensor::{DType, Tensor};
 
 use extension::FusedKernels;
@@ -135,6 +137,26 @@ fn fused_group_norm_any<const D: usize>(
         gn.epsilon,
         act.code(),
     );
+    Ok(Tensor::from_dispatch(y))
+}
+
+/// A depthwise conv (`groups == C_in == C_out`) with explicit `padding` `[top, left, bottom,
+/// right]` as one direct kernel each way, or `Err(x)` back where it does not apply (kernels off,
+/// not flex f32, not depthwise, or a kernel larger than the padded map).
+pub(crate) fn fused_depthwise(conv: &Conv2d, x: Tensor<4>, padding: [usize; 4]) -> Result<Tensor<4>, Tensor<4>> {
+    let [n, c, h, w] = x.dims();
+    let [kh, kw] = conv.kernel_size;
+    let d =
+        depthwise::Depthwise { n, c, h, w, kernel: [kh, kw], stride: conv.stride, dilation: conv.dilation, padding };
+    if !on_flex_f32(&x) || conv.groups != c || conv.weight.dims() != [c, 1, kh, kw] || d.output().is_none() {
+        return Err(x);
+    }
+    let bias = match &conv.bias {
+        Some(b) if b.dims() == [c] => b.val(),
+        Some(_) => return Err(x),
+        None => Tensor::zeros([c], &x.device()),
+    };
+    let y = Dispatch::fused_depthwise(x.into_dispatch(), conv.weight.val().into_dispatch(), bias.into_dispatch(), d);
     Ok(Tensor::from_dispatch(y))
 }
 

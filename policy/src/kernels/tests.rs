@@ -172,3 +172,44 @@ fn fused_channels_last_group_norm_equals_the_unet_composed_form() {
         assert_close(what, c, f, if *what == "value" { 2e-5 } else { 2e-4 });
     }
 }
+
+#[test]
+fn fused_depthwise_equals_burns_grouped_conv_with_gradients() {
+    use burn::nn::PaddingConfig2d;
+    use burn::nn::conv::Conv2dConfig;
+
+    let device = Device::flex().autodiff();
+    // B0's 5×5 stride-2 geometry with TF-same padding (asymmetric), and a 3×3 stride-1 one.
+    for (k, stride, padding, bias) in [(5, 2, (1, 1, 2, 2), false), (3, 1, (1, 1, 1, 1), true)] {
+        let conv = Conv2dConfig::new([24, 24], [k, k])
+            .with_stride([stride, stride])
+            .with_groups(24)
+            .with_bias(bias)
+            .with_padding(PaddingConfig2d::Explicit(padding.0, padding.1, padding.2, padding.3))
+            .init(&device);
+        let x = Tensor::<4>::random([3, 24, 13, 12], Distribution::Normal(0.0, 1.0), &device).require_grad();
+        let fused = super::fused_depthwise(&conv, x.clone(), [padding.0, padding.1, padding.2, padding.3])
+            .expect("the fused path applies on flex");
+        let composed = conv.forward(x.clone());
+        assert_eq!(fused.dims(), composed.dims());
+        let w = Tensor::<4>::random(fused.dims(), Distribution::Normal(0.0, 1.0), &device);
+        let grads_of = |y: Tensor<4>| {
+            let grads = (y.clone() * w.clone()).sum().backward();
+            let v = |t: Option<Tensor<4>>| t.map(|t| t.try_to_vec_as::<f32>().unwrap()).unwrap_or_default();
+            let gb = conv.bias.as_ref().and_then(|b| b.val().grad(&grads)).map(|t| t.try_to_vec_as::<f32>().unwrap());
+            [
+                y.try_to_vec_as::<f32>().unwrap(),
+                v(x.grad(&grads)),
+                v(conv.weight.val().grad(&grads)),
+                gb.unwrap_or_default(),
+            ]
+        };
+        let (f, c) = (grads_of(fused), grads_of(composed));
+        for ((what, c), f) in ["value", "dx", "dweight", "dbias"].iter().zip(&c).zip(&f) {
+            if *what == "dbias" && !bias {
+                continue;
+            }
+            assert_close(&format!("k={k} s={stride} {what}"), c, f, 2e-4);
+        }
+    }
+}

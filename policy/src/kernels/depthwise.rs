@@ -1,0 +1,307 @@
+//! Depthwise 2-D convolution (one filter per channel), forward and backward, on NCHW `f32`
+//! slices: a direct loop per (sample, channel) plane whose inner loop runs along an output row
+//! (contiguous for stride 1, so it vectorises), the planes on the rayon pool.
+//!
+//! burn-flex's grouped conv pays a fixed cost of a few hundred ns per plane, which dominates on
+//! the small maps of EfficientNet's last stages, and its backward (a transposed conv plus a loop
+//! over the groups for the weight gradient) is 5–8× its forward. Here both directions are one
+//! pass over the planes.
+
+use pulp::Arch;
+use rayon::prelude::*;
+
+use super::elementwise::CHUNK;
+
+/// The geometry of a depthwise conv: input `[n, c, h, w]`, kernel `kh × kw`, stride, dilation,
+/// padding `[top, left, bottom, right]` (TF "same" padding is asymmetric).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Depthwise {
+    pub n: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub kernel: [usize; 2],
+    pub stride: [usize; 2],
+    pub dilation: [usize; 2],
+    pub padding: [usize; 4],
+}
+
+impl Depthwise {
+    /// The output map's `[h, w]`; `None` if the kernel does not fit the padded input.
+    pub(crate) fn output(&self) -> Option<[usize; 2]> {
+        let [kh, kw] = self.kernel;
+        let [sh, sw] = self.stride;
+        let [dh, dw] = self.dilation;
+        let [top, left, bottom, right] = self.padding;
+        let span_h = dh * kh.checked_sub(1)? + 1;
+        let span_w = dw * kw.checked_sub(1)? + 1;
+        let (ph, pw) = (self.h + top + bottom, self.w + left + right);
+        if sh == 0 || sw == 0 || ph < span_h || pw < span_w {
+            return None;
+        }
+        Some([(ph - span_h) / sh + 1, (pw - span_w) / sw + 1])
+    }
+
+    fn taps(&self) -> usize {
+        self.kernel[0] * self.kernel[1]
+    }
+
+    /// For tap column `kx`: the output columns `lo..hi` whose input column is inside the map, and
+    /// the input column of output column `lo` (`ix = ox·sw + kx·dw − left`).
+    #[inline(always)]
+    fn columns(&self, kx: usize, wo: usize) -> (usize, usize, usize) {
+        let (sw, offset) = (self.stride[1], kx * self.dilation[1]);
+        let left = self.padding[1];
+        // Smallest ox with ox·sw + offset ≥ left; one past the largest with ix ≤ w − 1.
+        let lo = left.saturating_sub(offset).div_ceil(sw);
+        let hi = if self.w + left > offset { ((self.w + left - offset - 1) / sw + 1).min(wo) } else { 0 };
+        if lo >= hi {
+            return (0, 0, 0);
+        }
+        (lo, hi, lo * sw + offset - left)
+    }
+
+    /// The input row of output row `oy` and tap row `ky`, if inside the map.
+    #[inline(always)]
+    fn row(&self, oy: usize, ky: usize) -> Option<usize> {
+        (oy * self.stride[0] + ky * self.dilation[0]).checked_sub(self.padding[0]).filter(|&iy| iy < self.h)
+    }
+}
+
+/// Runs `f(plane index, a plane, b plane)` over the `n·c` planes, in parallel for large maps.
+fn for_each_plane<F>(len: usize, a_plane: usize, a: &[f32], b_plane: usize, b: &mut [f32], f: F)
+where
+    F: Fn(usize, &[f32], &mut [f32]) + Sync,
+{
+    if a_plane == 0 || b_plane == 0 {
+        return;
+    }
+    let run = |(i, (a, b)): (usize, (&[f32], &mut [f32]))| {
+        Arch::new().dispatch(
+            #[inline(always)]
+            || f(i, a, b),
+        )
+    };
+    if len <= CHUNK {
+        a.chunks(a_plane).zip(b.chunks_mut(b_plane)).enumerate().for_each(run);
+    } else {
+        a.par_chunks(a_plane).zip(b.par_chunks_mut(b_plane)).enumerate().for_each(run);
+    }
+}
+
+/// `y = depthwise(x, weight) + bias`; `weight` is `[c, kh·kw]`, `bias` `[c]`, `y` `[n, c, ho, wo]`.
+pub(crate) fn forward(d: Depthwise, x: &[f32], weight: &[f32], bias: &[f32], y: &mut [f32]) {
+    let Some([ho, wo]) = d.output() else { return };
+    let (taps, kw, c) = (d.taps(), d.kernel[1], d.c);
+    let sw = d.stride[1];
+    debug_assert!(x.len() == d.n * c * d.h * d.w && y.len() == d.n * c * ho * wo);
+    for_each_plane(x.len() + y.len(), d.h * d.w, x, ho * wo, y, |p, x, y| {
+        let ch = p % c;
+        let wts = &weight[ch * taps..(ch + 1) * taps];
+        y.fill(bias[ch]);
+        for (oy, out) in y.chunks_exact_mut(wo).enumerate() {
+            for ky in 0..d.kernel[0] {
+                let Some(iy) = d.row(oy, ky) else { continue };
+                let input = &x[iy * d.w..(iy + 1) * d.w];
+                for kx in 0..kw {
+                    let wv = wts[ky * kw + kx];
+                    let (lo, hi, ix) = d.columns(kx, wo);
+                    if sw == 1 {
+                        for (o, v) in out[lo..hi].iter_mut().zip(&input[ix..]) {
+                            *o = v.mul_add(wv, *o);
+                        }
+                    } else {
+                        for (o, v) in out[lo..hi].iter_mut().zip(input[ix..].iter().step_by(sw)) {
+                            *o = v.mul_add(wv, *o);
+                        }
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// The gradients of [`forward`] for the output gradient `g`: `(dx, dweight, dbias)` with
+/// `dweight` `[c, kh·kw]`, summed over samples in order (independent of the thread count).
+pub(crate) fn backward(d: Depthwise, x: &[f32], weight: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let Some([ho, wo]) = d.output() else { return (vec![0.0; x.len()], vec![0.0; d.c * d.taps()], vec![0.0; d.c]) };
+    let (taps, kw, c, n) = (d.taps(), d.kernel[1], d.c, d.n);
+    let sw = d.stride[1];
+    let (plane_in, plane_out) = (d.h * d.w, ho * wo);
+    debug_assert!(x.len() == n * c * plane_in && g.len() == n * c * plane_out);
+    let mut dx = vec![0.0f32; x.len()];
+    // dx: every output pixel scatters its gradient back along its taps.
+    for_each_plane(x.len() + g.len(), plane_out, g, plane_in, &mut dx, |p, g, dx| {
+        let ch = p % c;
+        let wts = &weight[ch * taps..(ch + 1) * taps];
+        for (oy, grow) in g.chunks_exact(wo).enumerate() {
+            for ky in 0..d.kernel[0] {
+                let Some(iy) = d.row(oy, ky) else { continue };
+                let row = &mut dx[iy * d.w..(iy + 1) * d.w];
+                for kx in 0..kw {
+                    let wv = wts[ky * kw + kx];
+                    let (lo, hi, ix) = d.columns(kx, wo);
+                    if sw == 1 {
+                        for (o, v) in row[ix..].iter_mut().zip(&grow[lo..hi]) {
+                            *o = v.mul_add(wv, *o);
+                        }
+                    } else {
+                        for (o, v) in row[ix..].iter_mut().step_by(sw).zip(&grow[lo..hi]) {
+                            *o = v.mul_add(wv, *o);
+                        }
+                    }
+                }
+            }
+        }
+    });
+    // dweight and dbias per plane (taps + 1 sums), then over samples.
+    let mut sums = vec![0.0f32; n * c * (taps + 1)];
+    let per_plane = |p: usize, g: &[f32], out: &mut [f32]| {
+        let x = &x[p * plane_in..(p + 1) * plane_in];
+        out[taps] = g.iter().sum();
+        for (oy, grow) in g.chunks_exact(wo).enumerate() {
+            for ky in 0..d.kernel[0] {
+                let Some(iy) = d.row(oy, ky) else { continue };
+                let input = &x[iy * d.w..(iy + 1) * d.w];
+                for kx in 0..kw {
+                    let (lo, hi, ix) = d.columns(kx, wo);
+                    let dot: f32 = if sw == 1 {
+                        grow[lo..hi].iter().zip(&input[ix..]).map(|(a, b)| a * b).sum()
+                    } else {
+                        grow[lo..hi].iter().zip(input[ix..].iter().step_by(sw)).map(|(a, b)| a * b).sum()
+                    };
+                    out[ky * kw + kx] += dot;
+                }
+            }
+        }
+    };
+    for_each_plane(x.len() + g.len(), plane_out, g, taps + 1, &mut sums, per_plane);
+    let mut dweight = vec![0.0f32; c * taps];
+    let mut dbias = vec![0.0f32; c];
+    for (p, s) in sums.chunks_exact(taps + 1).enumerate() {
+        let ch = p % c;
+        for (a, b) in dweight[ch * taps..(ch + 1) * taps].iter_mut().zip(&s[..taps]) {
+            *a += b;
+        }
+        dbias[ch] += s[taps];
+    }
+    (dx, dweight, dbias)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The conv by its definition, in f64.
+    fn reference(d: Depthwise, x: &[f64], weight: &[f64], bias: &[f64]) -> Vec<f64> {
+        let [ho, wo] = d.output().unwrap_or([0, 0]);
+        let [kh, kw] = d.kernel;
+        let mut y = vec![0.0; d.n * d.c * ho * wo];
+        for p in 0..d.n * d.c {
+            let ch = p % d.c;
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let mut s = bias[ch];
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let iy = (oy * d.stride[0] + ky * d.dilation[0]) as isize - d.padding[0] as isize;
+                            let ix = (ox * d.stride[1] + kx * d.dilation[1]) as isize - d.padding[1] as isize;
+                            if (0..d.h as isize).contains(&iy) && (0..d.w as isize).contains(&ix) {
+                                s += weight[ch * kh * kw + ky * kw + kx]
+                                    * x[p * d.h * d.w + iy as usize * d.w + ix as usize];
+                            }
+                        }
+                    }
+                    y[p * ho * wo + oy * wo + ox] = s;
+                }
+            }
+        }
+        y
+    }
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).max(1);
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s as f32 / u32::MAX as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// EfficientNet-B0's geometries (3×3 and 5×5, stride 1 and 2 with TF-same asymmetric
+    /// padding), a dilated one, and one too small for the kernel on one side.
+    fn cases() -> Vec<Depthwise> {
+        let dw = |n, c, h, w, k, s, padding| Depthwise {
+            n,
+            c,
+            h,
+            w,
+            kernel: [k, k],
+            stride: [s, s],
+            dilation: [1, 1],
+            padding,
+        };
+        let mut v = vec![
+            dw(2, 3, 12, 12, 3, 1, [1, 1, 1, 1]),
+            dw(2, 3, 12, 12, 3, 2, [0, 0, 1, 1]),
+            dw(1, 4, 7, 9, 5, 2, [1, 1, 2, 2]),
+            dw(3, 2, 6, 6, 5, 1, [2, 2, 2, 2]),
+            dw(2, 2, 3, 3, 5, 1, [2, 2, 2, 2]),
+            dw(1, 40, 24, 24, 5, 2, [1, 1, 2, 2]),
+        ];
+        v.push(Depthwise { dilation: [2, 2], ..dw(1, 2, 9, 10, 3, 1, [2, 2, 2, 2]) });
+        v
+    }
+
+    #[test]
+    fn forward_matches_the_definition() {
+        for d in cases() {
+            let [ho, wo] = d.output().unwrap();
+            let x = values(d.n * d.c * d.h * d.w, 1);
+            let wt = values(d.c * d.taps(), 2);
+            let b = values(d.c, 3);
+            let mut y = vec![0.0; d.n * d.c * ho * wo];
+            forward(d, &x, &wt, &b, &mut y);
+            let f64s = |v: &[f32]| v.iter().map(|&a| f64::from(a)).collect::<Vec<_>>();
+            let want = reference(d, &f64s(&x), &f64s(&wt), &f64s(&b));
+            for (i, (a, b)) in y.iter().zip(&want).enumerate() {
+                assert!((f64::from(*a) - b).abs() < 1e-5, "{d:?}[{i}]: {a} against {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn backward_matches_the_adjoint_of_forward() {
+        // The conv is linear in x and in (weight, bias): <g, conv(x)> = <conv*(g), x>, so each
+        // gradient equals the reference forward's response to unit perturbations.
+        for d in cases() {
+            let [ho, wo] = d.output().unwrap();
+            let x = values(d.n * d.c * d.h * d.w, 4);
+            let wt = values(d.c * d.taps(), 5);
+            let g = values(d.n * d.c * ho * wo, 6);
+            let (dx, dw, db) = backward(d, &x, &wt, &g);
+            let f64s = |v: &[f32]| v.iter().map(|&a| f64::from(a)).collect::<Vec<_>>();
+            let (xd, wd, gd) = (f64s(&x), f64s(&wt), f64s(&g));
+            let loss = |x: &[f64], w: &[f64], b: &[f64]| -> f64 {
+                reference(d, x, w, b).iter().zip(&gd).map(|(y, g)| y * g).sum()
+            };
+            let zero_b = vec![0.0; d.c];
+            let unit = |len: usize, i: usize| (0..len).map(|j| f64::from(u8::from(i == j))).collect::<Vec<_>>();
+            for i in (0..x.len()).step_by(5) {
+                let want = loss(&unit(x.len(), i), &wd, &zero_b);
+                assert!((f64::from(dx[i]) - want).abs() < 1e-4, "{d:?} dx[{i}]: {} against {want}", dx[i]);
+            }
+            for i in 0..wt.len() {
+                let want = loss(&xd, &unit(wt.len(), i), &zero_b);
+                assert!((f64::from(dw[i]) - want).abs() < 1e-3, "{d:?} dw[{i}]: {} against {want}", dw[i]);
+            }
+            for ch in 0..d.c {
+                let want = loss(&xd, &vec![0.0; wt.len()], &unit(d.c, ch));
+                assert!((f64::from(db[ch]) - want).abs() < 1e-3, "{d:?} db[{ch}]: {} against {want}", db[ch]);
+            }
+        }
+    }
+}
