@@ -194,9 +194,12 @@ fn main() {
     );
     println!("| preset | kernels | block | ticks | p50 ms | p99 ms | mean ms | max ms | over 250 ms |");
     println!("|---|---|---:|---:|---:|---:|---:|---:|---:|");
-    let runs = (0..o.blocks).flat_map(|block| {
-        o.presets.iter().flat_map(move |&preset| o.kernels.iter().map(move |&fused| (block, preset, fused)))
-    });
+    let mut runs = Vec::new();
+    for block in 0..o.blocks {
+        for &preset in &o.presets {
+            runs.extend(o.kernels.iter().map(|&fused| (block, preset, fused)));
+        }
+    }
     for (block, preset, fused) in runs {
         set_fused_kernels(fused);
         match bench(preset, &o) {

@@ -2,7 +2,9 @@
 //! for the `reference` and `small` presets on the flex backend with 2 rayon threads.
 //!
 //! `cargo bench -p navifleet-policy --bench policy [-- --quick] [-- --preset small] [-- --only <substring>]`
-//! Prints a Markdown table (median and p90 over the timed runs, after warm-up).
+//! Prints a Markdown table (median and p90 over the timed runs, after warm-up). Rows marked
+//! "composed ops" run with the fused CPU kernels off (`set_fused_kernels(false)`), timed call by
+//! call alternately with the row above them.
 
 use std::time::{Duration, Instant};
 
@@ -42,12 +44,35 @@ fn time(mut f: impl FnMut(), warmup: usize, min_runs: usize, max_runs: usize, bu
     (median, p90, samples.len())
 }
 
-/// Runs `f` with the activations composed from Burn ops instead of the fused kernels.
-fn composed<T>(f: impl FnOnce() -> T) -> T {
-    set_fused_kernels(false);
-    let out = f();
+/// Times `f` with the fused kernels on and off (every activation, GroupNorm and depthwise conv
+/// composed from Burn ops, `set_fused_kernels(false)`), alternating call by call so that a change
+/// of the machine's speed during the run hits both alike; as [`time`] otherwise.
+fn time_fused_and_composed(
+    mut f: impl FnMut(),
+    warmup: usize,
+    min_runs: usize,
+    max_runs: usize,
+    budget: Duration,
+) -> [(f64, f64, usize); 2] {
+    let mut samples = [Vec::new(), Vec::new()];
+    let start = Instant::now();
+    let mut round = 0;
+    while round < warmup + min_runs || (round < warmup + max_runs && start.elapsed() < 2 * budget) {
+        for (i, fused) in [true, false].into_iter().enumerate() {
+            set_fused_kernels(fused);
+            let t = Instant::now();
+            f();
+            if round >= warmup {
+                samples[i].push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        round += 1;
+    }
     set_fused_kernels(true);
-    out
+    samples.map(|mut v| {
+        v.sort_by(f64::total_cmp);
+        (v[v.len() / 2], v[(v.len() * 9 / 10).min(v.len() - 1)], v.len())
+    })
 }
 
 fn images(b: usize, ch: usize, cfg: &PolicyConfig, device: &Device) -> Tensor<4> {
@@ -88,7 +113,9 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
             }
         };
         if want(&format!("encoder B={b}")) {
-            push(format!("encoder B={b}"), time(encode, warm, min, 200, budget));
+            let [fused, composed] = time_fused_and_composed(encode, warm, min, 200, budget);
+            push(format!("encoder B={b}"), fused);
+            push(format!("encoder B={b}, composed ops"), composed);
         }
         // The same with the backbone work on one thread of ops (see `set_parallel_backbones`).
         let work = format!("encoder B={b}, backbones not split over 2 threads");
@@ -96,11 +123,6 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
             set_parallel_backbones(false);
             push(work, time(encode, warm, min, 200, budget));
             set_parallel_backbones(true);
-        }
-        // The same with the activations composed from Burn ops (see `set_fused_kernels`).
-        let work = format!("encoder B={b}, composed activations");
-        if want(&work) {
-            push(work, composed(|| time(encode, warm, min, 200, budget)));
         }
         let masked = || {
             if let Ok(ctx) = policy.encode_masked(obs.clone()) {
@@ -128,51 +150,49 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
         );
     }
 
-    let generate = |b: usize, n: usize, k: usize, method: Method, rng: &mut StdRng| {
+    // `compare`: the fused kernels against the composed ops, interleaved (two rows), else one row.
+    let generate = |b: usize, n: usize, k: usize, method: Method, rng: &mut StdRng, compare: bool| {
         let mut pc = cfg.clone();
         pc.method = method;
         let Ok(p) = Policy::new(pc, policy.model().clone(), None) else {
-            return (f64::NAN, f64::NAN, 0);
+            return Vec::new();
         };
         let obs = images(b, f3, &cfg, &device);
         let goal = images(b, 3, &cfg, &device);
         let mask = Tensor::<1>::zeros([b], &device);
         let opts = GenerateOptions::new(PriorKind::Gaussian, k, n);
-        time(
-            || {
-                if let Ok(ctx) = p.encode(obs.clone(), goal.clone(), mask.clone())
-                    && let Ok(g) = p.generate(&ctx, &opts, rng)
-                {
-                    drop(g.waypoints.into_data());
-                }
-            },
-            warm,
-            min,
-            100,
-            budget,
-        )
+        let run = || {
+            if let Ok(ctx) = p.encode(obs.clone(), goal.clone(), mask.clone())
+                && let Ok(g) = p.generate(&ctx, &opts, rng)
+            {
+                drop(g.waypoints.into_data());
+            }
+        };
+        if compare {
+            time_fused_and_composed(run, warm, min, 100, budget).to_vec()
+        } else {
+            vec![time(run, warm, min, 100, budget)]
+        }
     };
+    // Each generation row; B = 1, k = 10 and 1 × 8 also with the kernels off, interleaved.
+    let mut rows: Vec<(String, usize, usize, usize, Method, bool)> = Vec::new();
     for b in [1usize, 8] {
         for k in [1usize, 4, 7, 10] {
-            let work = format!("generate gaussian B={b} k={k}");
-            if want(&work) {
-                push(work, generate(b, 1, k, Method::Bridge, &mut rng));
-            }
+            rows.push((format!("generate gaussian B={b} k={k}"), b, 1, k, Method::Bridge, b == 1 && k == 10));
         }
     }
-    if want("generate gaussian B=1 k=10, composed activations") {
-        let row = composed(|| generate(1, 1, 10, Method::Bridge, &mut rng));
-        push("generate gaussian B=1 k=10, composed activations".to_string(), row);
-    }
-    if want("1 context × 8 samples k=10") {
-        push("1 context × 8 samples k=10".to_string(), generate(1, 8, 10, Method::Bridge, &mut rng));
-    }
-    if want("1 context × 8 samples k=10, composed activations") {
-        let row = composed(|| generate(1, 8, 10, Method::Bridge, &mut rng));
-        push("1 context × 8 samples k=10, composed activations".to_string(), row);
-    }
-    if want("NoMaD DDPM B=1 k=10") {
-        push("NoMaD DDPM B=1 k=10".to_string(), generate(1, 1, 10, Method::Ddpm, &mut rng));
+    rows.push(("1 context × 8 samples k=10".to_string(), 1, 8, 10, Method::Bridge, true));
+    rows.push(("NoMaD DDPM B=1 k=10".to_string(), 1, 1, 10, Method::Ddpm, false));
+    for (work, b, n, k, method, compare) in rows {
+        if want(&work) {
+            let mut timed = generate(b, n, k, method, &mut rng, compare).into_iter();
+            if let Some(fused) = timed.next() {
+                push(work.clone(), fused);
+            }
+            if let Some(composed) = timed.next() {
+                push(format!("{work}, composed ops"), composed);
+            }
+        }
     }
     // One training step at B=32: forward + backward + AdamW, on one thread (the step before
     // data-parallel shards) and cut into 2 shards on the 2 threads (`train_step`).
@@ -199,7 +219,7 @@ fn bench_preset(name: &'static str, cfg: PolicyConfig, quick: bool, filter: Opti
                 n => format!("train step B=32 (fwd + bwd + AdamW), {n} shards"),
             };
             if !fused {
-                work.push_str(", composed activations");
+                work.push_str(", composed ops");
             }
             (shards, fused, work)
         })

@@ -60,9 +60,9 @@ pub(crate) fn group_norm(gn: &GroupNorm, x: Tensor<4>) -> Tensor<4> {
 
 /// `act(group_norm(gn, x))`: one fused kernel each way on flex, else the composed forms.
 pub(crate) fn group_norm_then(gn: &GroupNorm, x: Tensor<4>, act: Activation) -> Tensor<4> {
-    match kernels::fused_group_norm(gn, x, act) {
-        Ok(y) => y,
-        Err(x) => act.apply(group_norm(gn, x)),
+    match kernels::fused_group_norm(gn, &x, act) {
+        Some(y) => y,
+        None => act.apply(group_norm(gn, x)),
     }
 }
 
@@ -183,10 +183,9 @@ fn explicit_padding(conv: &Conv2d) -> Option<[usize; 4]> {
 ///   direct.
 pub(crate) fn depthwise(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let Some(padding) = explicit_padding(conv) else { return conv.forward(x) };
-    let x = match kernels::fused_depthwise(conv, x, padding) {
-        Ok(y) => return y,
-        Err(x) => x,
-    };
+    if let Some(y) = kernels::fused_depthwise(conv, &x, padding) {
+        return y;
+    }
     let [n, _, h, w] = x.dims();
     let [ho, wo] = conv_out_size(conv, [h, w], padding);
     let pairs = h * w * ho * wo;

@@ -14,8 +14,8 @@ use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Distribution, Tensor};
 
 use super::efficientnet::EfficientNet;
-use super::ops::{conv1x1, depthwise, global_mean, group_norm, pointwise_pooled};
-use crate::kernels::swish;
+use super::ops::{conv1x1, depthwise, global_mean, group_norm, group_norm_then, pointwise_pooled};
+use crate::kernels::{Activation, swish};
 
 fn sync<const D: usize>(x: &Tensor<D>) {
     // Reading one element forces the work on lazy backends; flex is eager anyway.
@@ -47,29 +47,23 @@ impl Laps {
 fn profile_forward(net: &EfficientNet, input: Tensor<4>, l: &mut Laps) -> Tensor<4> {
     let x = net.conv_stem.forward(input);
     l.lap("stem conv", &x);
-    let x = group_norm(&net.bn0, x);
-    l.lap("groupnorm", &x);
-    let mut x = swish(x);
-    l.lap("swish", &x);
+    let mut x = group_norm_then(&net.bn0, x, Activation::Swish);
+    l.lap("groupnorm+swish", &x);
     for block in &net.blocks {
         let side = x.dims()[2];
         let shortcut = block.residual.then(|| x.clone());
         if let (Some(conv), Some(bn)) = (&block.expand_conv, &block.bn0) {
             x = conv1x1(conv, x);
             l.lap(&format!("expand 1x1 @{side}"), &x);
-            x = group_norm(bn, x);
-            l.lap("groupnorm", &x);
-            x = swish(x);
-            l.lap("swish", &x);
+            x = group_norm_then(bn, x, Activation::Swish);
+            l.lap("groupnorm+swish", &x);
         }
         x = depthwise(&block.depthwise_conv, x);
         let k = block.depthwise_conv.kernel_size[0];
         let s = block.depthwise_conv.stride[0];
         l.lap(&format!("dw k{k} s{s} @{side}"), &x);
-        x = group_norm(&block.bn1, x);
-        l.lap("groupnorm", &x);
-        x = swish(x);
-        l.lap("swish", &x);
+        x = group_norm_then(&block.bn1, x, Activation::Swish);
+        l.lap("groupnorm+swish", &x);
         let [n, mid, _, _] = x.dims();
         let squeezed = global_mean(x.clone());
         l.lap("se pool", &squeezed);
@@ -80,7 +74,7 @@ fn profile_forward(net: &EfficientNet, input: Tensor<4>, l: &mut Laps) -> Tensor
         l.lap("se scale", &x);
         x = conv1x1(&block.project_conv, x);
         l.lap(&format!("project 1x1 @{}", x.dims()[2]), &x);
-        x = group_norm(&block.bn2, x);
+        x = group_norm_then(&block.bn2, x, Activation::Identity);
         l.lap("groupnorm", &x);
         if let Some(s) = shortcut {
             x = x + s;
@@ -89,18 +83,22 @@ fn profile_forward(net: &EfficientNet, input: Tensor<4>, l: &mut Laps) -> Tensor
     }
     let x = conv1x1(&net.conv_head, x);
     l.lap("head 1x1", &x);
-    let x = swish(group_norm(&net.bn1, x));
-    l.lap("head gn+swish", &x);
+    let x = group_norm_then(&net.bn1, x, Activation::Swish);
+    l.lap("groupnorm+swish", &x);
     x
 }
 
 /// Where one backbone forward spends its time, for the obs batch (4 frames, 3 ch) and the goal
-/// batch (1 image, 6 ch) of a B = 1 encoder call.
+/// batch (1 image, 6 ch) of a B = 1 encoder call, with the fused kernels and without them.
+/// (Run alone: it flips the process-wide kernel switch.)
 #[test]
 #[ignore]
 fn profile_backbone_layers() {
     let dev = Device::flex();
-    for (n, c) in [(4usize, 3usize), (3, 3), (1, 3), (1, 6)] {
+    for (n, c, fused) in
+        [(4usize, 3usize), (3, 3), (1, 3), (1, 6)].into_iter().flat_map(|(n, c)| [(n, c, true), (n, c, false)])
+    {
+        crate::kernels::set_fused_kernels(fused);
         let net = EfficientNet::b0(c, 0.0, 0.0, &dev);
         let input = Tensor::<4>::random([n, c, 96, 96], Distribution::Normal(0.0, 1.0), &dev);
         let mut runs = Vec::new();
@@ -122,7 +120,8 @@ fn profile_backbone_layers() {
         rows.sort_by(|a, b| b.2.total_cmp(&a.2));
         let med: f64 = rows.iter().map(|r| r.1).sum();
         let min: f64 = rows.iter().map(|r| r.2).sum();
-        eprintln!("\n== backbone N={n} C={c}: sum of medians {med:.1} ms, sum of minima {min:.1} ms");
+        let kernels = if fused { "fused kernels" } else { "composed ops" };
+        eprintln!("\n== backbone N={n} C={c}, {kernels}: sum of medians {med:.1} ms, sum of minima {min:.1} ms");
         eprintln!("{:>24} {:>9} {:>9} {:>6}", "op", "median", "min", "min %");
         for (k, md, mn) in rows {
             eprintln!("{k:>24} {md:9.2} {mn:9.2} {:6.1}", 100.0 * mn / min);
@@ -200,6 +199,10 @@ fn group_norm_variants() {
             &[
                 ("ops::group_norm", &|| sync(&group_norm(&gn, x.clone()))),
                 ("burn GroupNorm", &|| sync(&gn.forward(x.clone()))),
+                ("ops::group_norm + swish", &|| sync(&swish(group_norm(&gn, x.clone())))),
+                ("fused group norm + swish", &|| {
+                    sync(&crate::kernels::fused_group_norm(&gn, &x, Activation::Swish).unwrap())
+                }),
             ],
             25,
         );

@@ -7,10 +7,7 @@
 //! over the groups for the weight gradient) is 5–8× its forward. Here both directions are one
 //! pass over the planes.
 
-use pulp::Arch;
-use rayon::prelude::*;
-
-use super::elementwise::CHUNK;
+use super::simd::{SlabKernel, for_each_slab};
 
 /// The geometry of a depthwise conv: input `[n, c, h, w]`, kernel `kh × kw`, stride, dilation,
 /// padding `[top, left, bottom, right]` (TF "same" padding is asymmetric).
@@ -68,72 +65,72 @@ impl Depthwise {
     }
 }
 
-/// Runs `f(plane index, a plane, b plane)` over the `n·c` planes, in parallel for large maps.
-fn for_each_plane<F>(len: usize, a_plane: usize, a: &[f32], b_plane: usize, b: &mut [f32], f: F)
-where
-    F: Fn(usize, &[f32], &mut [f32]) + Sync,
-{
-    if a_plane == 0 || b_plane == 0 {
-        return;
-    }
-    let run = |(i, (a, b)): (usize, (&[f32], &mut [f32]))| {
-        Arch::new().dispatch(
-            #[inline(always)]
-            || f(i, a, b),
-        )
-    };
-    if len <= CHUNK {
-        a.chunks(a_plane).zip(b.chunks_mut(b_plane)).enumerate().for_each(run);
+/// `out[lo..hi] += w · input[ix..]` with stride `sw` through the input.
+#[inline(always)]
+fn axpy_row(out: &mut [f32], input: &[f32], w: f32, sw: usize) {
+    if sw == 1 {
+        for (o, v) in out.iter_mut().zip(input) {
+            *o += v * w;
+        }
     } else {
-        a.par_chunks(a_plane).zip(b.par_chunks_mut(b_plane)).enumerate().for_each(run);
+        for (o, v) in out.iter_mut().zip(input.iter().step_by(sw)) {
+            *o += v * w;
+        }
+    }
+}
+
+/// The forward pass on one (sample, channel) plane.
+struct ForwardPlane<'a> {
+    d: Depthwise,
+    wo: usize,
+    weight: &'a [f32],
+    bias: &'a [f32],
+}
+
+impl SlabKernel<()> for ForwardPlane<'_> {
+    #[inline(always)]
+    fn run(&self, p: usize, x: &[f32], y: &mut [f32], _: &mut [()]) {
+        let (d, wo) = (self.d, self.wo);
+        let (taps, kw) = (d.taps(), d.kernel[1]);
+        let ch = p % d.c;
+        let wts = &self.weight[ch * taps..(ch + 1) * taps];
+        y.fill(self.bias[ch]);
+        for (oy, out) in y.chunks_exact_mut(wo).enumerate() {
+            for ky in 0..d.kernel[0] {
+                let Some(iy) = d.row(oy, ky) else { continue };
+                let input = &x[iy * d.w..(iy + 1) * d.w];
+                for kx in 0..kw {
+                    let (lo, hi, ix) = d.columns(kx, wo);
+                    axpy_row(&mut out[lo..hi], &input[ix..], wts[ky * kw + kx], d.stride[1]);
+                }
+            }
+        }
     }
 }
 
 /// `y = depthwise(x, weight) + bias`; `weight` is `[c, kh·kw]`, `bias` `[c]`, `y` `[n, c, ho, wo]`.
 pub(crate) fn forward(d: Depthwise, x: &[f32], weight: &[f32], bias: &[f32], y: &mut [f32]) {
     let Some([ho, wo]) = d.output() else { return };
-    let (taps, kw, c) = (d.taps(), d.kernel[1], d.c);
-    let sw = d.stride[1];
-    debug_assert!(x.len() == d.n * c * d.h * d.w && y.len() == d.n * c * ho * wo);
-    for_each_plane(x.len() + y.len(), d.h * d.w, x, ho * wo, y, |p, x, y| {
-        let ch = p % c;
-        let wts = &weight[ch * taps..(ch + 1) * taps];
-        y.fill(bias[ch]);
-        for (oy, out) in y.chunks_exact_mut(wo).enumerate() {
-            for ky in 0..d.kernel[0] {
-                let Some(iy) = d.row(oy, ky) else { continue };
-                let input = &x[iy * d.w..(iy + 1) * d.w];
-                for kx in 0..kw {
-                    let wv = wts[ky * kw + kx];
-                    let (lo, hi, ix) = d.columns(kx, wo);
-                    if sw == 1 {
-                        for (o, v) in out[lo..hi].iter_mut().zip(&input[ix..]) {
-                            *o = v.mul_add(wv, *o);
-                        }
-                    } else {
-                        for (o, v) in out[lo..hi].iter_mut().zip(input[ix..].iter().step_by(sw)) {
-                            *o = v.mul_add(wv, *o);
-                        }
-                    }
-                }
-            }
-        }
-    });
+    debug_assert!(x.len() == d.n * d.c * d.h * d.w && y.len() == d.n * d.c * ho * wo);
+    let mut unit = vec![(); d.n * d.c];
+    for_each_slab(&ForwardPlane { d, wo, weight, bias }, (x, d.h * d.w), (y, ho * wo), (&mut unit, 1));
 }
 
-/// The gradients of [`forward`] for the output gradient `g`: `(dx, dweight, dbias)` with
-/// `dweight` `[c, kh·kw]`, summed over samples in order (independent of the thread count).
-pub(crate) fn backward(d: Depthwise, x: &[f32], weight: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let Some([ho, wo]) = d.output() else { return (vec![0.0; x.len()], vec![0.0; d.c * d.taps()], vec![0.0; d.c]) };
-    let (taps, kw, c, n) = (d.taps(), d.kernel[1], d.c, d.n);
-    let sw = d.stride[1];
-    let (plane_in, plane_out) = (d.h * d.w, ho * wo);
-    debug_assert!(x.len() == n * c * plane_in && g.len() == n * c * plane_out);
-    let mut dx = vec![0.0f32; x.len()];
-    // dx: every output pixel scatters its gradient back along its taps.
-    for_each_plane(x.len() + g.len(), plane_out, g, plane_in, &mut dx, |p, g, dx| {
-        let ch = p % c;
-        let wts = &weight[ch * taps..(ch + 1) * taps];
+/// The input gradient on one plane: every output pixel's gradient scattered back along its taps.
+struct InputGradPlane<'a> {
+    d: Depthwise,
+    wo: usize,
+    weight: &'a [f32],
+}
+
+impl SlabKernel<()> for InputGradPlane<'_> {
+    #[inline(always)]
+    fn run(&self, p: usize, g: &[f32], dx: &mut [f32], _: &mut [()]) {
+        let (d, wo) = (self.d, self.wo);
+        let (taps, kw, sw) = (d.taps(), d.kernel[1], d.stride[1]);
+        let ch = p % d.c;
+        let wts = &self.weight[ch * taps..(ch + 1) * taps];
+        dx.fill(0.0);
         for (oy, grow) in g.chunks_exact(wo).enumerate() {
             for ky in 0..d.kernel[0] {
                 let Some(iy) = d.row(oy, ky) else { continue };
@@ -143,39 +140,75 @@ pub(crate) fn backward(d: Depthwise, x: &[f32], weight: &[f32], g: &[f32]) -> (V
                     let (lo, hi, ix) = d.columns(kx, wo);
                     if sw == 1 {
                         for (o, v) in row[ix..].iter_mut().zip(&grow[lo..hi]) {
-                            *o = v.mul_add(wv, *o);
+                            *o += v * wv;
                         }
                     } else {
                         for (o, v) in row[ix..].iter_mut().step_by(sw).zip(&grow[lo..hi]) {
-                            *o = v.mul_add(wv, *o);
+                            *o += v * wv;
                         }
                     }
                 }
             }
         }
-    });
-    // dweight and dbias per plane (taps + 1 sums), then over samples.
-    let mut sums = vec![0.0f32; n * c * (taps + 1)];
-    let per_plane = |p: usize, g: &[f32], out: &mut [f32]| {
-        let x = &x[p * plane_in..(p + 1) * plane_in];
-        out[taps] = g.iter().sum();
+    }
+}
+
+/// The weight and bias gradients' share of one plane: `taps + 1` sums (`Σ g·x` per tap, `Σ g`).
+struct WeightGradPlane<'a> {
+    d: Depthwise,
+    wo: usize,
+    g: &'a [f32],
+}
+
+impl SlabKernel<()> for WeightGradPlane<'_> {
+    #[inline(always)]
+    fn run(&self, p: usize, x: &[f32], out: &mut [f32], _: &mut [()]) {
+        let (d, wo) = (self.d, self.wo);
+        let (taps, kw, sw) = (d.taps(), d.kernel[1], d.stride[1]);
+        let plane_out = self.g.len() / (d.n * d.c).max(1);
+        let g = &self.g[p * plane_out..(p + 1) * plane_out];
+        out.fill(0.0);
+        let mut total = 0.0f32;
+        for v in g {
+            total += v;
+        }
+        out[taps] = total;
         for (oy, grow) in g.chunks_exact(wo).enumerate() {
             for ky in 0..d.kernel[0] {
                 let Some(iy) = d.row(oy, ky) else { continue };
                 let input = &x[iy * d.w..(iy + 1) * d.w];
                 for kx in 0..kw {
                     let (lo, hi, ix) = d.columns(kx, wo);
-                    let dot: f32 = if sw == 1 {
-                        grow[lo..hi].iter().zip(&input[ix..]).map(|(a, b)| a * b).sum()
+                    let mut dot = 0.0f32;
+                    if sw == 1 {
+                        for (a, b) in grow[lo..hi].iter().zip(&input[ix..]) {
+                            dot += a * b;
+                        }
                     } else {
-                        grow[lo..hi].iter().zip(input[ix..].iter().step_by(sw)).map(|(a, b)| a * b).sum()
-                    };
+                        for (a, b) in grow[lo..hi].iter().zip(input[ix..].iter().step_by(sw)) {
+                            dot += a * b;
+                        }
+                    }
                     out[ky * kw + kx] += dot;
                 }
             }
         }
-    };
-    for_each_plane(x.len() + g.len(), plane_out, g, taps + 1, &mut sums, per_plane);
+    }
+}
+
+/// The gradients of [`forward`] for the output gradient `g`: `(dx, dweight, dbias)` with
+/// `dweight` `[c, kh·kw]`, summed over samples in order (independent of the thread count).
+pub(crate) fn backward(d: Depthwise, x: &[f32], weight: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let taps = d.taps();
+    let Some([ho, wo]) = d.output() else { return (vec![0.0; x.len()], vec![0.0; d.c * taps], vec![0.0; d.c]) };
+    let (c, planes) = (d.c, d.n * d.c);
+    let (plane_in, plane_out) = (d.h * d.w, ho * wo);
+    debug_assert!(x.len() == planes * plane_in && g.len() == planes * plane_out);
+    let mut unit = vec![(); planes];
+    let mut dx = vec![0.0f32; x.len()];
+    for_each_slab(&InputGradPlane { d, wo, weight }, (g, plane_out), (&mut dx, plane_in), (&mut unit, 1));
+    let mut sums = vec![0.0f32; planes * (taps + 1)];
+    for_each_slab(&WeightGradPlane { d, wo, g }, (x, plane_in), (&mut sums, taps + 1), (&mut unit, 1));
     let mut dweight = vec![0.0f32; c * taps];
     let mut dbias = vec![0.0f32; c];
     for (p, s) in sums.chunks_exact(taps + 1).enumerate() {
@@ -274,6 +307,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::needless_range_loop)] // the indices pick unit perturbations too
     fn backward_matches_the_adjoint_of_forward() {
         // The conv is linear in x and in (weight, bias): <g, conv(x)> = <conv*(g), x>, so each
         // gradient equals the reference forward's response to unit perturbations.

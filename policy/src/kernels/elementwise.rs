@@ -10,12 +10,9 @@
 //! the exponent set through the bits): within 2 ulp of libm over `[−87.3, 88.3]`, clamped
 //! outside, which is below the smallest normal or at the largest finite power of two.
 
-use pulp::Arch;
-use rayon::prelude::*;
+use std::marker::PhantomData;
 
-/// Elements per rayon task: below this a tensor runs on the calling thread (a fork costs a few
-/// µs, a 16 K-element SiLU about as much).
-pub(crate) const CHUNK: usize = 16 * 1024;
+use super::simd::{CHUNK, SlabKernel, for_each_slab};
 
 const LOG2E: f32 = std::f32::consts::LOG2_E;
 /// `ln 2` split so that `n · LN2_HI` is exact for the `n` used here.
@@ -28,16 +25,16 @@ const ROUND: f32 = 12_582_912.0;
 #[inline(always)]
 pub(crate) fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.3, 88.3);
-    let t = x.mul_add(LOG2E, ROUND);
+    let t = x * LOG2E + ROUND;
     let n = t - ROUND;
-    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
+    let r = (x - n * LN2_HI) - n * LN2_LO;
     let mut p: f32 = 1.987_569_1e-4;
-    p = p.mul_add(r, 1.398_199_9e-3);
-    p = p.mul_add(r, 8.333_452e-3);
-    p = p.mul_add(r, 4.166_579_6e-2);
-    p = p.mul_add(r, 1.666_666_5e-1);
-    p = p.mul_add(r, 5.000_000_1e-1);
-    let e = (p * r).mul_add(r, r) + 1.0;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let e = (p * r * r + r) + 1.0;
     // n is an integer in [−126, 127]: 2ⁿ through the exponent bits.
     let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
     e * scale
@@ -61,7 +58,7 @@ pub(crate) fn swish(x: f32) -> f32 {
 #[inline(always)]
 pub(crate) fn swish_grad(x: f32, g: f32) -> f32 {
     let s = sigmoid(x);
-    g * s * x.mul_add(1.0 - s, 1.0)
+    g * s * (x * (1.0 - s) + 1.0)
 }
 
 /// `tanh(softplus(x))`, the Mish gate, without overflow: with `e = e^(−|x|)`,
@@ -70,8 +67,8 @@ pub(crate) fn swish_grad(x: f32, g: f32) -> f32 {
 fn mish_gate(x: f32) -> f32 {
     let e = exp(-x.abs());
     let (num, den) = if x >= 0.0 {
-        let a = e.mul_add(2.0, 1.0);
-        (a, (2.0 * e).mul_add(e, a))
+        let a = 2.0 * e + 1.0;
+        (a, 2.0 * e * e + a)
     } else {
         let n = e * (e + 2.0);
         (n, n + 2.0)
@@ -89,89 +86,104 @@ pub(crate) fn mish(x: f32) -> f32 {
 #[inline(always)]
 pub(crate) fn mish_grad(x: f32, g: f32) -> f32 {
     let t = mish_gate(x);
-    g * (x * t.mul_add(-t, 1.0)).mul_add(sigmoid(x), t)
+    g * (x * (1.0 - t * t) * sigmoid(x) + t)
 }
 
-/// `out[i] = f(x[i])`, vectorised and (for large slices) parallel.
-pub(crate) fn map<F: Fn(f32) -> f32 + Copy + Sync>(x: &[f32], out: &mut [f32], f: F) {
+/// An element-wise activation as a type: kernels are generic over it, so each activation gets
+/// its own vectorised loop with [`forward`](Self::forward) / [`backward`](Self::backward)
+/// inlined. (Passed as a fn item instead, the call goes through a `FnOnce` shim that the
+/// compiler may leave out of line, compiled without the vector unit's features, where every
+/// `mul_add` is a call to software `fmaf`: measured 4.7× slower than Burn's composed ops.
+/// Hence also no `mul_add` in the kernels: where a body is not inlined into the vectorised
+/// context, plain `a * b + c` still compiles to baseline SSE2 vector code.)
+pub(crate) trait Pointwise: Copy + Send + Sync + 'static {
+    /// `act(x)`.
+    fn forward(x: f32) -> f32;
+    /// `act'(x) · g`.
+    fn backward(x: f32, g: f32) -> f32;
+}
+
+/// No activation (a plain GroupNorm).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Identity;
+
+impl Pointwise for Identity {
+    #[inline(always)]
+    fn forward(x: f32) -> f32 {
+        x
+    }
+    #[inline(always)]
+    fn backward(_: f32, g: f32) -> f32 {
+        g
+    }
+}
+
+/// SiLU, [`swish`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Swish;
+
+impl Pointwise for Swish {
+    #[inline(always)]
+    fn forward(x: f32) -> f32 {
+        swish(x)
+    }
+    #[inline(always)]
+    fn backward(x: f32, g: f32) -> f32 {
+        swish_grad(x, g)
+    }
+}
+
+/// [`mish`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Mish;
+
+impl Pointwise for Mish {
+    #[inline(always)]
+    fn forward(x: f32) -> f32 {
+        mish(x)
+    }
+    #[inline(always)]
+    fn backward(x: f32, g: f32) -> f32 {
+        mish_grad(x, g)
+    }
+}
+
+/// `A` forward on one slab (`out` from `x`, or in place when `x` is empty).
+struct Forward<A>(PhantomData<A>);
+
+impl<A: Pointwise> SlabKernel<()> for Forward<A> {
+    #[inline(always)]
+    fn run(&self, _: usize, x: &[f32], out: &mut [f32], _: &mut [()]) {
+        for (o, &v) in out.iter_mut().zip(x) {
+            *o = A::forward(v);
+        }
+    }
+}
+
+/// `A` backward on one slab: `g` (the output) becomes `A'(x)·g` in place.
+struct Backward<A>(PhantomData<A>);
+
+impl<A: Pointwise> SlabKernel<()> for Backward<A> {
+    #[inline(always)]
+    fn run(&self, _: usize, x: &[f32], g: &mut [f32], _: &mut [()]) {
+        for (d, &v) in g.iter_mut().zip(x) {
+            *d = A::backward(v, *d);
+        }
+    }
+}
+
+/// `out[i] = A(x[i])`, vectorised and (for large slices) parallel.
+pub(crate) fn map<A: Pointwise>(x: &[f32], out: &mut [f32]) {
     debug_assert_eq!(x.len(), out.len());
-    let run = |x: &[f32], out: &mut [f32]| {
-        Arch::new().dispatch(
-            #[inline(always)]
-            || {
-                for (o, &v) in out.iter_mut().zip(x) {
-                    *o = f(v);
-                }
-            },
-        )
-    };
-    if x.len() <= CHUNK {
-        run(x, out);
-    } else {
-        out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(o, x)| run(x, o));
-    }
+    let mut unit = vec![(); x.len().div_ceil(CHUNK)];
+    for_each_slab(&Forward::<A>(PhantomData), (x, CHUNK), (out, CHUNK), (&mut unit, 1));
 }
 
-/// `x[i] = f(x[i])` in place, vectorised and (for large slices) parallel.
-pub(crate) fn map_inplace<F: Fn(f32) -> f32 + Copy + Sync>(x: &mut [f32], f: F) {
-    let run = |x: &mut [f32]| {
-        Arch::new().dispatch(
-            #[inline(always)]
-            || {
-                for v in x.iter_mut() {
-                    *v = f(*v);
-                }
-            },
-        )
-    };
-    if x.len() <= CHUNK {
-        run(x);
-    } else {
-        x.par_chunks_mut(CHUNK).for_each(run);
-    }
-}
-
-/// `g[i] = f(x[i], g[i])` in place, vectorised and (for large slices) parallel.
-pub(crate) fn map2_inplace<F: Fn(f32, f32) -> f32 + Copy + Sync>(x: &[f32], g: &mut [f32], f: F) {
+/// `g[i] = A'(x[i]) · g[i]` in place, vectorised and (for large slices) parallel.
+pub(crate) fn map2_inplace<A: Pointwise>(x: &[f32], g: &mut [f32]) {
     debug_assert_eq!(x.len(), g.len());
-    let run = |x: &[f32], g: &mut [f32]| {
-        Arch::new().dispatch(
-            #[inline(always)]
-            || {
-                for (d, &v) in g.iter_mut().zip(x) {
-                    *d = f(v, *d);
-                }
-            },
-        )
-    };
-    if x.len() <= CHUNK {
-        run(x, g);
-    } else {
-        g.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(g, x)| run(x, g));
-    }
-}
-
-/// `out[i] = f(x[i], g[i])`, vectorised and (for large slices) parallel.
-pub(crate) fn map2<F: Fn(f32, f32) -> f32 + Copy + Sync>(x: &[f32], g: &[f32], out: &mut [f32], f: F) {
-    debug_assert!(x.len() == out.len() && g.len() == out.len());
-    let run = |x: &[f32], g: &[f32], out: &mut [f32]| {
-        Arch::new().dispatch(
-            #[inline(always)]
-            || {
-                for ((o, &v), &d) in out.iter_mut().zip(x).zip(g) {
-                    *o = f(v, d);
-                }
-            },
-        )
-    };
-    if x.len() <= CHUNK {
-        run(x, g, out);
-    } else {
-        out.par_chunks_mut(CHUNK)
-            .zip(x.par_chunks(CHUNK))
-            .zip(g.par_chunks(CHUNK))
-            .for_each(|((o, x), g)| run(x, g, o));
-    }
+    let mut unit = vec![(); x.len().div_ceil(CHUNK)];
+    for_each_slab(&Backward::<A>(PhantomData), (x, CHUNK), (g, CHUNK), (&mut unit, 1));
 }
 
 #[cfg(test)]
@@ -222,15 +234,16 @@ mod tests {
     }
 
     #[test]
-    fn map_and_map2_cover_every_element_serial_and_parallel() {
+    fn map_and_map2_inplace_cover_every_element_serial_and_parallel() {
         for n in [0, 1, 7, CHUNK, CHUNK + 3, 5 * CHUNK + 11] {
             let x: Vec<f32> = (0..n).map(|i| (i % 97) as f32 * 0.1 - 4.8).collect();
             let g: Vec<f32> = (0..n).map(|i| (i % 13) as f32 - 6.0).collect();
             let mut out = vec![f32::NAN; n];
-            map(&x, &mut out, swish);
+            map::<Swish>(&x, &mut out);
             assert!(out.iter().zip(&x).all(|(&o, &v)| o == swish(v)), "map, n = {n}");
-            map2(&x, &g, &mut out, mish_grad);
-            assert!(out.iter().zip(x.iter().zip(&g)).all(|(&o, (&v, &d))| o == mish_grad(v, d)), "map2, n = {n}");
+            let mut dg = g.clone();
+            map2_inplace::<Mish>(&x, &mut dg);
+            assert!(dg.iter().zip(x.iter().zip(&g)).all(|(&o, (&v, &d))| o == mish_grad(v, d)), "map2, n = {n}");
         }
     }
 }

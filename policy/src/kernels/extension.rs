@@ -96,17 +96,33 @@ fn groups_of(x: &FlexTensor, groups: usize, channels_last: bool) -> Groups {
     Groups { n, c, hw: rest.iter().product(), groups: groups.max(1) }
 }
 
+/// Evaluates `$body` with the type `$a` bound to the [`Pointwise`](elementwise::Pointwise)
+/// activation of `kind`, so that each activation gets its own monomorphised kernel.
+macro_rules! with_activation {
+    ($kind:expr, $a:ident => $body:expr) => {
+        match Activation::from_code($kind) {
+            Activation::Identity => {
+                type $a = elementwise::Identity;
+                $body
+            }
+            Activation::Swish => {
+                type $a = elementwise::Swish;
+                $body
+            }
+            Activation::Mish => {
+                type $a = elementwise::Mish;
+                $body
+            }
+        }
+    };
+}
+
 impl FusedKernels for Flex {
     fn fused_activation(x: FlexTensor, kind: u8) -> FlexTensor {
-        let mut x = contiguous(x);
+        let x = contiguous(x);
         let n = x.layout().num_elements();
-        let f = Activation::from_code(kind).forward();
-        if let Some(buf) = x.try_storage_mut::<f32>() {
-            elementwise::map_inplace(&mut buf[..n], f);
-            return x;
-        }
         let mut out = vec![0.0f32; n];
-        elementwise::map(&x.storage::<f32>()[..n], &mut out, f);
+        with_activation!(kind, A => elementwise::map::<A>(&x.storage::<f32>()[..n], &mut out));
         tensor(out, x.layout().shape().clone())
     }
 
@@ -114,14 +130,13 @@ impl FusedKernels for Flex {
         let x = contiguous(x);
         let mut grad = contiguous(grad);
         let n = x.layout().num_elements();
-        let f = Activation::from_code(kind).backward();
         let xs = &x.storage::<f32>()[..n];
         if let Some(buf) = grad.try_storage_mut::<f32>() {
-            elementwise::map2_inplace(xs, &mut buf[..n], f);
+            with_activation!(kind, A => elementwise::map2_inplace::<A>(xs, &mut buf[..n]));
             return grad;
         }
-        let mut out = vec![0.0f32; n];
-        elementwise::map2(xs, &grad.storage::<f32>()[..n], &mut out, f);
+        let mut out = grad.storage::<f32>()[..n].to_vec();
+        with_activation!(kind, A => elementwise::map2_inplace::<A>(xs, &mut out));
         tensor(out, x.layout().shape().clone())
     }
 
@@ -137,16 +152,13 @@ impl FusedKernels for Flex {
         let (x, gamma, beta) = (contiguous(x), contiguous(gamma), contiguous(beta));
         let shape = groups_of(&x, groups, channels_last);
         let mut y = vec![0.0f32; shape.len()];
-        let forward = if channels_last { group_norm::forward_channels_last } else { group_norm::forward };
-        let (mean, inv) = forward(
-            shape,
-            &x.storage::<f32>()[..shape.len()],
-            &gamma.storage::<f32>()[..shape.c],
-            &beta.storage::<f32>()[..shape.c],
-            epsilon as f32,
-            &mut y,
-            Activation::from_code(kind).forward(),
-        );
+        let (xs, gs, bs) =
+            (&x.storage::<f32>()[..shape.len()], &gamma.storage::<f32>()[..shape.c], &beta.storage::<f32>()[..shape.c]);
+        let (mean, inv) = with_activation!(kind, A => if channels_last {
+            group_norm::forward_channels_last::<A>(shape, xs, gs, bs, epsilon as f32, &mut y)
+        } else {
+            group_norm::forward::<A>(shape, xs, gs, bs, epsilon as f32, &mut y)
+        });
         let stats = Shape::new([shape.slabs()]);
         (tensor(y, x.layout().shape().clone()), tensor(mean, stats.clone()), tensor(inv, stats))
     }
@@ -167,18 +179,15 @@ impl FusedKernels for Flex {
         let shape = groups_of(&x, groups, channels_last);
         let len = shape.len();
         let mut grad = contiguous(grad);
-        let backward = if channels_last { group_norm::backward_channels_last } else { group_norm::backward };
         let run = |g: &mut [f32]| {
-            backward(
-                shape,
-                &x.storage::<f32>()[..len],
-                &gamma.storage::<f32>()[..shape.c],
-                &beta.storage::<f32>()[..shape.c],
-                &mean.storage::<f32>()[..shape.slabs()],
-                &inv_std.storage::<f32>()[..shape.slabs()],
-                g,
-                Activation::from_code(kind).backward(),
-            )
+            let xs = &x.storage::<f32>()[..len];
+            let (gs, bs) = (&gamma.storage::<f32>()[..shape.c], &beta.storage::<f32>()[..shape.c]);
+            let (ms, is) = (&mean.storage::<f32>()[..shape.slabs()], &inv_std.storage::<f32>()[..shape.slabs()]);
+            with_activation!(kind, A => if channels_last {
+                group_norm::backward_channels_last::<A>(shape, xs, gs, bs, ms, is, g)
+            } else {
+                group_norm::backward::<A>(shape, xs, gs, bs, ms, is, g)
+            })
         };
         let (dx, (dgamma, dbeta)) = match grad.try_storage_mut::<f32>() {
             Some(buf) => {

@@ -6,10 +6,10 @@
 //! (sample, group) slab is reduced and written independently: serially for small maps, on the
 //! rayon pool otherwise. Statistics are the two-pass mean and biased variance, as PyTorch's.
 
-use pulp::Arch;
-use rayon::prelude::*;
+use std::marker::PhantomData;
 
-use super::elementwise::CHUNK;
+use super::elementwise::Pointwise;
+use super::simd::{SlabKernel, for_each_slab};
 
 /// The shape of a GroupNorm input: `n` samples, `c` channels in `groups` groups, `hw` values
 /// per channel plane.
@@ -61,7 +61,7 @@ fn sum_sq_centred(x: &[f32], mean: f32) -> f32 {
     for c in &mut chunks {
         for (a, v) in acc.iter_mut().zip(c) {
             let d = v - mean;
-            *a = d.mul_add(d, *a);
+            *a += d * d;
         }
     }
     acc.iter().sum::<f32>() + chunks.remainder().iter().map(|v| (v - mean) * (v - mean)).sum::<f32>()
@@ -70,15 +70,7 @@ fn sum_sq_centred(x: &[f32], mean: f32) -> f32 {
 /// `(Σ g, Σ g·x̂)` over one plane, `x̂ = (x − mean)·inv`, with `g` overwritten by `act'(z)·g`
 /// where `z = x̂·γ + β` (the activation's backward fused into the reduction).
 #[inline(always)]
-fn plane_backward<G: Fn(f32, f32) -> f32>(
-    x: &[f32],
-    g: &mut [f32],
-    mean: f32,
-    inv: f32,
-    gamma: f32,
-    beta: f32,
-    act_grad: G,
-) -> (f32, f32) {
+fn plane_backward<A: Pointwise>(x: &[f32], g: &mut [f32], mean: f32, inv: f32, gamma: f32, beta: f32) -> (f32, f32) {
     let mut s = [0.0f32; 8];
     let mut sx = [0.0f32; 8];
     let mut xs = x.chunks_exact(8);
@@ -86,49 +78,21 @@ fn plane_backward<G: Fn(f32, f32) -> f32>(
     for (xc, gc) in (&mut xs).zip(&mut gs) {
         for i in 0..8 {
             let xhat = (xc[i] - mean) * inv;
-            let dz = act_grad(xhat.mul_add(gamma, beta), gc[i]);
+            let dz = A::backward(xhat * gamma + beta, gc[i]);
             gc[i] = dz;
             s[i] += dz;
-            sx[i] = dz.mul_add(xhat, sx[i]);
+            sx[i] += dz * xhat;
         }
     }
     let (mut s, mut sx) = (s.iter().sum::<f32>(), sx.iter().sum::<f32>());
     for (xv, gv) in xs.remainder().iter().zip(gs.into_remainder()) {
         let xhat = (xv - mean) * inv;
-        let dz = act_grad(xhat.mul_add(gamma, beta), *gv);
+        let dz = A::backward(xhat * gamma + beta, *gv);
         *gv = dz;
         s += dz;
-        sx = dz.mul_add(xhat, sx);
+        sx += dz * xhat;
     }
     (s, sx)
-}
-
-/// Runs `f(slab index, x slab, out slab, aux slab)` over consecutive slabs of `slab` values (a
-/// (sample, group) channels-first, a sample channels-last), in parallel when the tensor is
-/// large; `aux` holds `aux_per_slab` results per slab.
-fn for_each_slab<T, F>(slab: usize, x: &[f32], out: &mut [f32], aux: &mut [T], aux_per_slab: usize, f: F)
-where
-    T: Send,
-    F: Fn(usize, &[f32], &mut [f32], &mut [T]) + Sync,
-{
-    if slab == 0 || aux_per_slab == 0 {
-        return;
-    }
-    let run = |(i, ((x, out), aux)): (usize, ((&[f32], &mut [f32]), &mut [T]))| {
-        Arch::new().dispatch(
-            #[inline(always)]
-            || f(i, x, out, aux),
-        )
-    };
-    if x.len() <= CHUNK {
-        x.chunks(slab).zip(out.chunks_mut(slab)).zip(aux.chunks_mut(aux_per_slab)).enumerate().for_each(run);
-    } else {
-        x.par_chunks(slab)
-            .zip(out.par_chunks_mut(slab))
-            .zip(aux.par_chunks_mut(aux_per_slab))
-            .enumerate()
-            .for_each(run);
-    }
 }
 
 /// `(dγ, dβ)` from the per (sample, channel) `(Σ dz, Σ dz·x̂)`, summed over samples in order
@@ -145,36 +109,88 @@ fn parameter_gradients(sums: &[(f32, f32)], c: usize) -> (Vec<f32>, Vec<f32>) {
     (dgamma, dbeta)
 }
 
+/// Channels-first forward on one (sample, group) slab; the aux result is its `(mean, 1/σ)`.
+struct ForwardFirst<'a, A> {
+    gamma: &'a [f32],
+    beta: &'a [f32],
+    shape: Groups,
+    epsilon: f32,
+    act: PhantomData<A>,
+}
+
+impl<A: Pointwise> SlabKernel<(f32, f32)> for ForwardFirst<'_, A> {
+    #[inline(always)]
+    fn run(&self, i: usize, x: &[f32], y: &mut [f32], stats: &mut [(f32, f32)]) {
+        let (cpg, hw) = (self.shape.channels_per_group(), self.shape.hw);
+        let m = self.shape.slab() as f32;
+        let mean = sum(x) / m;
+        let inv = 1.0 / (sum_sq_centred(x, mean) / m + self.epsilon).sqrt();
+        let first = (i % self.shape.groups) * cpg;
+        for j in 0..cpg {
+            let (a, b) = (inv * self.gamma[first + j], self.beta[first + j]);
+            let plane = j * hw..(j + 1) * hw;
+            for (o, &v) in y[plane.clone()].iter_mut().zip(&x[plane]) {
+                *o = A::forward((v - mean) * a + b);
+            }
+        }
+        stats[0] = (mean, inv);
+    }
+}
+
 /// `y = act((x − mean)/σ · γ + β)` per group; returns the per-slab `(mean, 1/σ)` that the
 /// backward pass reuses.
-pub(crate) fn forward<A: Fn(f32) -> f32 + Copy + Sync>(
+pub(crate) fn forward<A: Pointwise>(
     shape: Groups,
     x: &[f32],
     gamma: &[f32],
     beta: &[f32],
     epsilon: f32,
     y: &mut [f32],
-    act: A,
 ) -> (Vec<f32>, Vec<f32>) {
     debug_assert!(x.len() == shape.len() && y.len() == shape.len());
     debug_assert!(gamma.len() == shape.c && beta.len() == shape.c);
-    let (cpg, hw, groups) = (shape.channels_per_group(), shape.hw, shape.groups);
-    let m = shape.slab() as f32;
     let mut stats = vec![(0.0f32, 0.0f32); shape.slabs()];
-    for_each_slab(shape.slab(), x, y, &mut stats, 1, |i, x, y, stats| {
-        let mean = sum(x) / m;
-        let inv = 1.0 / (sum_sq_centred(x, mean) / m + epsilon).sqrt();
-        let first = (i % groups) * cpg;
-        for j in 0..cpg {
-            let (a, b) = (inv * gamma[first + j], beta[first + j]);
+    let kernel = ForwardFirst::<A> { gamma, beta, shape, epsilon, act: PhantomData };
+    for_each_slab(&kernel, (x, shape.slab()), (y, shape.slab()), (&mut stats, 1));
+    stats.into_iter().unzip()
+}
+
+/// Channels-first backward on one slab: the output gradient becomes the input's in place; the
+/// aux results are the slab's per-channel `(Σ dz, Σ dz·x̂)`.
+struct BackwardFirst<'a, A> {
+    gamma: &'a [f32],
+    beta: &'a [f32],
+    mean: &'a [f32],
+    inv_std: &'a [f32],
+    shape: Groups,
+    act: PhantomData<A>,
+}
+
+impl<A: Pointwise> SlabKernel<(f32, f32)> for BackwardFirst<'_, A> {
+    #[inline(always)]
+    fn run(&self, i: usize, x: &[f32], g: &mut [f32], channel: &mut [(f32, f32)]) {
+        let (cpg, hw) = (self.shape.channels_per_group(), self.shape.hw);
+        let m = self.shape.slab() as f32;
+        let (mu, inv) = (self.mean[i], self.inv_std[i]);
+        let first = (i % self.shape.groups) * cpg;
+        let (mut m1, mut m2) = (0.0f32, 0.0f32);
+        for (j, sums) in channel.iter_mut().enumerate() {
             let plane = j * hw..(j + 1) * hw;
-            for (o, &v) in y[plane.clone()].iter_mut().zip(&x[plane]) {
-                *o = act((v - mean).mul_add(a, b));
+            let gm = self.gamma[first + j];
+            *sums = plane_backward::<A>(&x[plane.clone()], &mut g[plane], mu, inv, gm, self.beta[first + j]);
+            m1 += gm * sums.0;
+            m2 += gm * sums.1;
+        }
+        let (m1, m2) = (m1 / m, m2 / m);
+        for j in 0..cpg {
+            let gm = self.gamma[first + j];
+            let plane = j * hw..(j + 1) * hw;
+            for (d, &v) in g[plane.clone()].iter_mut().zip(&x[plane]) {
+                let xhat = (v - mu) * inv;
+                *d = inv * (gm * *d - m1 - xhat * m2);
             }
         }
-        stats[0] = (mean, inv);
-    });
-    stats.into_iter().unzip()
+    }
 }
 
 /// The gradients of [`forward`]: `g` (the output's gradient) becomes the input's, and the
@@ -183,7 +199,7 @@ pub(crate) fn forward<A: Fn(f32) -> f32 + Copy + Sync>(
 /// With `dz = act'(z)·g` and `x̂ = (x − mean)/σ`, per channel `dβ = Σ dz`, `dγ = Σ dz·x̂`, and
 /// per group `dx = (γ·dz − mean(γ·dz) − x̂·mean(γ·dz·x̂)) / σ`.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn backward<G: Fn(f32, f32) -> f32 + Copy + Sync>(
+pub(crate) fn backward<A: Pointwise>(
     shape: Groups,
     x: &[f32],
     gamma: &[f32],
@@ -191,57 +207,32 @@ pub(crate) fn backward<G: Fn(f32, f32) -> f32 + Copy + Sync>(
     mean: &[f32],
     inv_std: &[f32],
     g: &mut [f32],
-    act_grad: G,
 ) -> (Vec<f32>, Vec<f32>) {
     debug_assert!(x.len() == shape.len() && g.len() == shape.len());
     debug_assert!(mean.len() == shape.slabs() && inv_std.len() == shape.slabs());
-    let (cpg, hw, groups) = (shape.channels_per_group(), shape.hw, shape.groups);
-    let m = shape.slab() as f32;
     // Per (sample, channel) sums, reduced over samples at the end (deterministic order).
     let mut sums = vec![(0.0f32, 0.0f32); shape.n * shape.c];
-    // `g` is both read and written: it goes in as the output slab, with `x` alongside.
-    for_each_slab(shape.slab(), x, g, &mut sums, cpg, |i, x, g, channel| {
-        let (mu, inv) = (mean[i], inv_std[i]);
-        let first = (i % groups) * cpg;
-        let (mut m1, mut m2) = (0.0f32, 0.0f32);
-        for (j, sums) in channel.iter_mut().enumerate() {
-            let plane = j * hw..(j + 1) * hw;
-            let gm = gamma[first + j];
-            *sums = plane_backward(&x[plane.clone()], &mut g[plane], mu, inv, gm, beta[first + j], act_grad);
-            m1 += gm * sums.0;
-            m2 += gm * sums.1;
-        }
-        let (m1, m2) = (m1 / m, m2 / m);
-        for j in 0..cpg {
-            let gm = gamma[first + j];
-            let plane = j * hw..(j + 1) * hw;
-            for (d, &v) in g[plane.clone()].iter_mut().zip(&x[plane]) {
-                let xhat = (v - mu) * inv;
-                *d = inv * (gm * *d - m1 - xhat * m2);
-            }
-        }
-    });
+    let kernel = BackwardFirst::<A> { gamma, beta, mean, inv_std, shape, act: PhantomData };
+    let cpg = shape.channels_per_group();
+    // `g` is both read and written: it goes in as the output slab, with `x` as the input.
+    for_each_slab(&kernel, (x, shape.slab()), (g, shape.slab()), (&mut sums, cpg));
     parameter_gradients(&sums, shape.c)
 }
 
-/// [`forward`] on a channels-last map `[N, T, C]` (`shape.hw` is `T`), the UNet's layout: a
-/// group is a block of columns, so the sums run down the rows per channel (vectorised across
-/// channels) and are then added per group.
-pub(crate) fn forward_channels_last<A: Fn(f32) -> f32 + Copy + Sync>(
+/// Channels-last forward on one sample `[T, C]`; the aux results are its groups' `(mean, 1/σ)`.
+struct ForwardLast<'a, A> {
+    gamma: &'a [f32],
+    beta: &'a [f32],
     shape: Groups,
-    x: &[f32],
-    gamma: &[f32],
-    beta: &[f32],
     epsilon: f32,
-    y: &mut [f32],
-    act: A,
-) -> (Vec<f32>, Vec<f32>) {
-    debug_assert!(x.len() == shape.len() && y.len() == shape.len());
-    debug_assert!(gamma.len() == shape.c && beta.len() == shape.c);
-    let (c, cpg, groups) = (shape.c, shape.channels_per_group(), shape.groups);
-    let m = shape.slab() as f32;
-    let mut stats = vec![(0.0f32, 0.0f32); shape.slabs()];
-    for_each_slab(shape.hw * c, x, y, &mut stats, groups, |_, x, y, stats| {
+    act: PhantomData<A>,
+}
+
+impl<A: Pointwise> SlabKernel<(f32, f32)> for ForwardLast<'_, A> {
+    #[inline(always)]
+    fn run(&self, _: usize, x: &[f32], y: &mut [f32], stats: &mut [(f32, f32)]) {
+        let (c, cpg) = (self.shape.c, self.shape.channels_per_group());
+        let m = self.shape.slab() as f32;
         let mut column = vec![0.0f32; c];
         for row in x.chunks_exact(c) {
             for (s, v) in column.iter_mut().zip(row) {
@@ -256,65 +247,90 @@ pub(crate) fn forward_channels_last<A: Fn(f32) -> f32 + Copy + Sync>(
         for row in x.chunks_exact(c) {
             for ((s, v), mu) in column.iter_mut().zip(row).zip(&mean) {
                 let d = v - mu;
-                *s = d.mul_add(d, *s);
+                *s += d * d;
             }
         }
         // Per channel: the scale 1/σ·γ (the column sums are done with; reuse their buffer).
         for (g, stat) in stats.iter_mut().enumerate() {
-            let inv = 1.0 / (column[g * cpg..(g + 1) * cpg].iter().sum::<f32>() / m + epsilon).sqrt();
+            let block = g * cpg..(g + 1) * cpg;
+            let inv = 1.0 / (column[block.clone()].iter().sum::<f32>() / m + self.epsilon).sqrt();
             *stat = (mean[g * cpg], inv);
-            for (a, gm) in column[g * cpg..(g + 1) * cpg].iter_mut().zip(&gamma[g * cpg..(g + 1) * cpg]) {
+            for (a, gm) in column[block.clone()].iter_mut().zip(&self.gamma[block]) {
                 *a = inv * gm;
             }
         }
         for (out, row) in y.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
-            for ((((o, v), mu), a), b) in out.iter_mut().zip(row).zip(&mean).zip(&column).zip(beta) {
-                *o = act((v - mu).mul_add(*a, *b));
+            for ((((o, v), mu), a), b) in out.iter_mut().zip(row).zip(&mean).zip(&column).zip(self.beta) {
+                *o = A::forward((v - mu) * a + b);
             }
         }
-    });
-    stats.into_iter().unzip()
+    }
 }
 
-/// [`backward`] on a channels-last map `[N, T, C]`, as [`forward_channels_last`].
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn backward_channels_last<G: Fn(f32, f32) -> f32 + Copy + Sync>(
+/// [`forward`] on a channels-last map `[N, T, C]` (`shape.hw` is `T`), the UNet's layout: a
+/// group is a block of columns, so the sums run down the rows per channel (vectorised across
+/// channels) and are then added per group.
+pub(crate) fn forward_channels_last<A: Pointwise>(
     shape: Groups,
     x: &[f32],
     gamma: &[f32],
     beta: &[f32],
-    mean: &[f32],
-    inv_std: &[f32],
-    g: &mut [f32],
-    act_grad: G,
+    epsilon: f32,
+    y: &mut [f32],
 ) -> (Vec<f32>, Vec<f32>) {
-    debug_assert!(x.len() == shape.len() && g.len() == shape.len());
-    debug_assert!(mean.len() == shape.slabs() && inv_std.len() == shape.slabs());
-    let (c, cpg, groups) = (shape.c, shape.channels_per_group(), shape.groups);
-    let m = shape.slab() as f32;
-    let mut sums = vec![(0.0f32, 0.0f32); shape.n * c];
-    for_each_slab(shape.hw * c, x, g, &mut sums, c, |i, x, g, channel| {
+    debug_assert!(x.len() == shape.len() && y.len() == shape.len());
+    debug_assert!(gamma.len() == shape.c && beta.len() == shape.c);
+    let mut stats = vec![(0.0f32, 0.0f32); shape.slabs()];
+    let kernel = ForwardLast::<A> { gamma, beta, shape, epsilon, act: PhantomData };
+    let sample = shape.hw * shape.c;
+    for_each_slab(&kernel, (x, sample), (y, sample), (&mut stats, shape.groups));
+    stats.into_iter().unzip()
+}
+
+/// Channels-last backward on one sample; the aux results are its per-channel `(Σ dz, Σ dz·x̂)`.
+struct BackwardLast<'a, A> {
+    gamma: &'a [f32],
+    beta: &'a [f32],
+    mean: &'a [f32],
+    inv_std: &'a [f32],
+    shape: Groups,
+    act: PhantomData<A>,
+}
+
+impl<A: Pointwise> SlabKernel<(f32, f32)> for BackwardLast<'_, A> {
+    #[inline(always)]
+    fn run(&self, i: usize, x: &[f32], g: &mut [f32], channel: &mut [(f32, f32)]) {
+        let (c, cpg, groups) = (self.shape.c, self.shape.channels_per_group(), self.shape.groups);
+        let m = self.shape.slab() as f32;
+        let (gamma, beta) = (self.gamma, self.beta);
         // Per channel: the group's mean and 1/σ.
-        let expand = |v: &[f32]| (0..c).map(|ch| v[i * groups + ch / cpg]).collect::<Vec<f32>>();
-        let (mu, inv) = (expand(mean), expand(inv_std));
+        let mut mu = vec![0.0f32; c];
+        let mut inv = vec![0.0f32; c];
+        for gi in 0..groups {
+            mu[gi * cpg..(gi + 1) * cpg].fill(self.mean[i * groups + gi]);
+            inv[gi * cpg..(gi + 1) * cpg].fill(self.inv_std[i * groups + gi]);
+        }
         let (mut s, mut sx) = (vec![0.0f32; c], vec![0.0f32; c]);
         for (grow, row) in g.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
             for ch in 0..c {
                 let xhat = (row[ch] - mu[ch]) * inv[ch];
-                let dz = act_grad(xhat.mul_add(gamma[ch], beta[ch]), grow[ch]);
+                let dz = A::backward(xhat * gamma[ch] + beta[ch], grow[ch]);
                 grow[ch] = dz;
                 s[ch] += dz;
-                sx[ch] = dz.mul_add(xhat, sx[ch]);
+                sx[ch] += dz * xhat;
             }
         }
         // Per group: mean(γ·dz) and mean(γ·dz·x̂), spread back over the group's channels.
         let (mut m1, mut m2) = (vec![0.0f32; c], vec![0.0f32; c]);
         for gi in 0..groups {
             let block = gi * cpg..(gi + 1) * cpg;
-            let a = block.clone().map(|ch| gamma[ch] * s[ch]).sum::<f32>() / m;
-            let b = block.clone().map(|ch| gamma[ch] * sx[ch]).sum::<f32>() / m;
-            m1[block.clone()].fill(a);
-            m2[block].fill(b);
+            let (mut a, mut b) = (0.0f32, 0.0f32);
+            for ch in block.clone() {
+                a += gamma[ch] * s[ch];
+                b += gamma[ch] * sx[ch];
+            }
+            m1[block.clone()].fill(a / m);
+            m2[block].fill(b / m);
         }
         for (grow, row) in g.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
             for ch in 0..c {
@@ -322,15 +338,35 @@ pub(crate) fn backward_channels_last<G: Fn(f32, f32) -> f32 + Copy + Sync>(
                 grow[ch] = inv[ch] * (gamma[ch] * grow[ch] - m1[ch] - xhat * m2[ch]);
             }
         }
-        for (out, (a, b)) in channel.iter_mut().zip(s.into_iter().zip(sx)) {
+        for ((out, a), b) in channel.iter_mut().zip(s).zip(sx) {
             *out = (a, b);
         }
-    });
-    parameter_gradients(&sums, c)
+    }
+}
+
+/// [`backward`] on a channels-last map `[N, T, C]`, as [`forward_channels_last`].
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn backward_channels_last<A: Pointwise>(
+    shape: Groups,
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    mean: &[f32],
+    inv_std: &[f32],
+    g: &mut [f32],
+) -> (Vec<f32>, Vec<f32>) {
+    debug_assert!(x.len() == shape.len() && g.len() == shape.len());
+    debug_assert!(mean.len() == shape.slabs() && inv_std.len() == shape.slabs());
+    let mut sums = vec![(0.0f32, 0.0f32); shape.n * shape.c];
+    let kernel = BackwardLast::<A> { gamma, beta, mean, inv_std, shape, act: PhantomData };
+    let sample = shape.hw * shape.c;
+    for_each_slab(&kernel, (x, sample), (g, sample), (&mut sums, shape.c));
+    parameter_gradients(&sums, shape.c)
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::elementwise::{Mish, Swish};
     use super::*;
 
     /// GroupNorm + activation and its gradients in f64, by the definitions (not the identities
@@ -386,15 +422,14 @@ mod tests {
             let (xd, gd, bd, wd) = (f64s(&x), f64s(&gamma), f64s(&beta), f64s(&w));
 
             let mut y = vec![0.0; shape.len()];
-            let (mean, inv) = forward(shape, &x, &gamma, &beta, 1e-5, &mut y, super::super::elementwise::swish);
+            let (mean, inv) = forward::<Swish>(shape, &x, &gamma, &beta, 1e-5, &mut y);
             let want = reference(shape, &xd, &gd, &bd, silu);
             for (a, b) in y.iter().zip(&want) {
                 assert!((f64::from(*a) - b).abs() < 2e-5 * b.abs().max(1.0), "forward: {a} against {b}");
             }
 
             let mut g = w.clone();
-            let (dgamma, dbeta) =
-                backward(shape, &x, &gamma, &beta, &mean, &inv, &mut g, super::super::elementwise::swish_grad);
+            let (dgamma, dbeta) = backward::<Swish>(shape, &x, &gamma, &beta, &mean, &inv, &mut g);
             let loss = |x: &[f64], gamma: &[f64], beta: &[f64]| -> f64 {
                 reference(shape, x, gamma, beta, silu).iter().zip(&wd).map(|(y, w)| y * w).sum()
             };
@@ -436,7 +471,6 @@ mod tests {
 
     #[test]
     fn channels_last_equals_channels_first_transposed() {
-        use super::super::elementwise::{mish, mish_grad};
         for shape in [Groups { n: 2, c: 8, hw: 8, groups: 2 }, Groups { n: 8, c: 256, hw: 8, groups: 8 }] {
             let (n, c, t) = (shape.n, shape.c, shape.hw);
             let x_last = values(shape.len(), 5, 2.0, 0.5);
@@ -452,8 +486,8 @@ mod tests {
                 out
             };
             let (mut y_last, mut y_first) = (vec![0.0; shape.len()], vec![0.0; shape.len()]);
-            let (m_l, i_l) = forward_channels_last(shape, &x_last, &gamma, &beta, 1e-5, &mut y_last, mish);
-            let (m_f, i_f) = forward(shape, &first(&x_last), &gamma, &beta, 1e-5, &mut y_first, mish);
+            let (m_l, i_l) = forward_channels_last::<Mish>(shape, &x_last, &gamma, &beta, 1e-5, &mut y_last);
+            let (m_f, i_f) = forward::<Mish>(shape, &first(&x_last), &gamma, &beta, 1e-5, &mut y_first);
             let close = |a: &[f32], b: &[f32], tol: f32, what: &str| {
                 for (i, (p, q)) in a.iter().zip(b).enumerate() {
                     assert!((p - q).abs() <= tol * q.abs().max(1.0), "{what}[{i}]: {p} against {q}");
@@ -463,9 +497,8 @@ mod tests {
             close(&m_l, &m_f, 1e-5, "mean");
             close(&i_l, &i_f, 1e-5, "1/σ");
             let (mut dx_last, mut dx_first) = (g_last.clone(), first(&g_last));
-            let (dg_l, db_l) =
-                backward_channels_last(shape, &x_last, &gamma, &beta, &m_l, &i_l, &mut dx_last, mish_grad);
-            let (dg_f, db_f) = backward(shape, &first(&x_last), &gamma, &beta, &m_f, &i_f, &mut dx_first, mish_grad);
+            let (dg_l, db_l) = backward_channels_last::<Mish>(shape, &x_last, &gamma, &beta, &m_l, &i_l, &mut dx_last);
+            let (dg_f, db_f) = backward::<Mish>(shape, &first(&x_last), &gamma, &beta, &m_f, &i_f, &mut dx_first);
             close(&first(&dx_last), &dx_first, 1e-4, "dx");
             close(&dg_l, &dg_f, 1e-4, "dγ");
             close(&db_l, &db_f, 1e-4, "dβ");

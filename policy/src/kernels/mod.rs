@@ -13,6 +13,7 @@ mod depthwise;
 mod elementwise;
 mod extension;
 mod group_norm;
+mod simd;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -45,24 +46,6 @@ impl Activation {
             1 => Self::Swish,
             2 => Self::Mish,
             _ => Self::Identity,
-        }
-    }
-
-    /// The scalar function, for the slice kernels.
-    fn forward(self) -> fn(f32) -> f32 {
-        match self {
-            Self::Identity => |x| x,
-            Self::Swish => elementwise::swish,
-            Self::Mish => elementwise::mish,
-        }
-    }
-
-    /// `(x, g) ↦ act'(x)·g`, for the slice kernels.
-    fn backward(self) -> fn(f32, f32) -> f32 {
-        match self {
-            Self::Identity => |_, g| g,
-            Self::Swish => elementwise::swish_grad,
-            Self::Mish => elementwise::mish_grad,
         }
     }
 
@@ -99,37 +82,31 @@ fn fused<const D: usize>(x: Tensor<D>, kind: Activation) -> Tensor<D> {
     Tensor::from_dispatch(Dispatch::fused_activation(x.into_dispatch(), kind.code()))
 }
 
-/// `act(gn(x))` on an NCHW map as one fused kernel each way, or `Err(x)` back where the kernel
-/// does not apply (kernels off, not flex f32, no affine parameters, or a channel count the
-/// groups do not divide), for the caller's composed form.
-pub(crate) fn fused_group_norm(gn: &GroupNorm, x: Tensor<4>, act: Activation) -> Result<Tensor<4>, Tensor<4>> {
-    let c = x.dims()[1];
-    fused_group_norm_any(gn, x, c, false, act)
+/// `act(gn(x))` on an NCHW map as one fused kernel each way, or `None` where the kernel does
+/// not apply (kernels off, not flex f32, no affine parameters, or a channel count the groups do
+/// not divide), for the caller's composed form.
+pub(crate) fn fused_group_norm(gn: &GroupNorm, x: &Tensor<4>, act: Activation) -> Option<Tensor<4>> {
+    fused_group_norm_any(gn, x, x.dims()[1], false, act)
 }
 
 /// [`fused_group_norm`] on a channels-last `[N, T, C]` map (the UNet's layout).
-pub(crate) fn fused_group_norm_channels_last(
-    gn: &GroupNorm,
-    x: Tensor<3>,
-    act: Activation,
-) -> Result<Tensor<3>, Tensor<3>> {
-    let c = x.dims()[2];
-    fused_group_norm_any(gn, x, c, true, act)
+pub(crate) fn fused_group_norm_channels_last(gn: &GroupNorm, x: &Tensor<3>, act: Activation) -> Option<Tensor<3>> {
+    fused_group_norm_any(gn, x, x.dims()[2], true, act)
 }
 
 fn fused_group_norm_any<const D: usize>(
     gn: &GroupNorm,
-    x: Tensor<D>,
+    x: &Tensor<D>,
     c: usize,
     channels_last: bool,
     act: Activation,
-) -> Result<Tensor<D>, Tensor<D>> {
-    let (Some(gamma), Some(beta)) = (&gn.gamma, &gn.beta) else { return Err(x) };
-    if !on_flex_f32(&x) || gn.num_groups == 0 || c % gn.num_groups != 0 || gamma.dims() != [c] {
-        return Err(x);
+) -> Option<Tensor<D>> {
+    let (Some(gamma), Some(beta)) = (&gn.gamma, &gn.beta) else { return None };
+    if !on_flex_f32(x) || gn.num_groups == 0 || !c.is_multiple_of(gn.num_groups) || gamma.dims() != [c] {
+        return None;
     }
     let (y, _, _) = Dispatch::fused_group_norm(
-        x.into_dispatch(),
+        x.clone().into_dispatch(),
         gamma.val().into_dispatch(),
         beta.val().into_dispatch(),
         gn.num_groups,
@@ -137,27 +114,32 @@ fn fused_group_norm_any<const D: usize>(
         gn.epsilon,
         act.code(),
     );
-    Ok(Tensor::from_dispatch(y))
+    Some(Tensor::from_dispatch(y))
 }
 
 /// A depthwise conv (`groups == C_in == C_out`) with explicit `padding` `[top, left, bottom,
-/// right]` as one direct kernel each way, or `Err(x)` back where it does not apply (kernels off,
-/// not flex f32, not depthwise, or a kernel larger than the padded map).
-pub(crate) fn fused_depthwise(conv: &Conv2d, x: Tensor<4>, padding: [usize; 4]) -> Result<Tensor<4>, Tensor<4>> {
+/// right]` as one direct kernel each way, or `None` where it does not apply (kernels off, not
+/// flex f32, not depthwise, or a kernel larger than the padded map).
+pub(crate) fn fused_depthwise(conv: &Conv2d, x: &Tensor<4>, padding: [usize; 4]) -> Option<Tensor<4>> {
     let [n, c, h, w] = x.dims();
     let [kh, kw] = conv.kernel_size;
     let d =
         depthwise::Depthwise { n, c, h, w, kernel: [kh, kw], stride: conv.stride, dilation: conv.dilation, padding };
-    if !on_flex_f32(&x) || conv.groups != c || conv.weight.dims() != [c, 1, kh, kw] || d.output().is_none() {
-        return Err(x);
+    if !on_flex_f32(x) || conv.groups != c || conv.weight.dims() != [c, 1, kh, kw] || d.output().is_none() {
+        return None;
     }
     let bias = match &conv.bias {
         Some(b) if b.dims() == [c] => b.val(),
-        Some(_) => return Err(x),
+        Some(_) => return None,
         None => Tensor::zeros([c], &x.device()),
     };
-    let y = Dispatch::fused_depthwise(x.into_dispatch(), conv.weight.val().into_dispatch(), bias.into_dispatch(), d);
-    Ok(Tensor::from_dispatch(y))
+    let y = Dispatch::fused_depthwise(
+        x.clone().into_dispatch(),
+        conv.weight.val().into_dispatch(),
+        bias.into_dispatch(),
+        d,
+    );
+    Some(Tensor::from_dispatch(y))
 }
 
 /// SiLU / swish, `x · σ(x)`.

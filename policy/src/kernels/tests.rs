@@ -103,7 +103,7 @@ fn fused_group_norm_equals_the_composed_form_with_parameter_gradients() {
             // A transposed-back view: the kernel must not assume a contiguous input.
             let input = xa.clone().swap_dims(2, 3).swap_dims(2, 3);
             let y = if fused {
-                super::fused_group_norm(&gn, input, act).expect("the fused path applies on flex")
+                super::fused_group_norm(&gn, &input, act).expect("the fused path applies on flex")
             } else {
                 let y = group_norm(&gn, input);
                 match act {
@@ -127,7 +127,7 @@ fn fused_group_norm_equals_the_composed_form_with_parameter_gradients() {
         assert_close(&format!("{act:?} plain"), &composed[0], &fused[0], 2e-5);
         // A GroupNorm without affine parameters is handed back for the composed form.
         let plain = GroupNormConfig::new(3, 48).with_affine(false).init(&device);
-        assert!(super::fused_group_norm(&plain, x.clone(), act).is_err());
+        assert!(super::fused_group_norm(&plain, &x, act).is_none());
         let ad = device.clone().autodiff();
         let (composed, fused) = (run(false, &ad), run(true, &ad));
         for ((what, c), f) in ["value", "dx", "dγ", "dβ"].iter().zip(&composed).zip(&fused) {
@@ -155,7 +155,7 @@ fn fused_channels_last_group_norm_equals_the_unet_composed_form() {
     gn.beta = Some(Param::from_tensor(Tensor::random([256], Distribution::Normal(0.0, 0.3), &device).require_grad()));
     let run = |fused: bool| {
         let y = if fused {
-            fused_group_norm_channels_last(&gn, x.clone(), Activation::Mish).expect("the fused path applies")
+            fused_group_norm_channels_last(&gn, &x, Activation::Mish).expect("the fused path applies")
         } else {
             composed_mish(group_norm(&gn, x.clone()))
         };
@@ -188,7 +188,7 @@ fn fused_depthwise_equals_burns_grouped_conv_with_gradients() {
             .with_padding(PaddingConfig2d::Explicit(padding.0, padding.1, padding.2, padding.3))
             .init(&device);
         let x = Tensor::<4>::random([3, 24, 13, 12], Distribution::Normal(0.0, 1.0), &device).require_grad();
-        let fused = super::fused_depthwise(&conv, x.clone(), [padding.0, padding.1, padding.2, padding.3])
+        let fused = super::fused_depthwise(&conv, &x, [padding.0, padding.1, padding.2, padding.3])
             .expect("the fused path applies on flex");
         let composed = conv.forward(x.clone());
         assert_eq!(fused.dims(), composed.dims());

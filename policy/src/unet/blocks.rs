@@ -118,9 +118,10 @@ impl Conv1dBlock {
     ///
     /// - `x`: `[B, T, i]` → `[B, T, o]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        match fused_group_norm_channels_last(&self.norm, self.conv.forward(x), Activation::Mish) {
-            Ok(y) => y,
-            Err(x) => mish(group_norm(&self.norm, x)),
+        let x = self.conv.forward(x);
+        match fused_group_norm_channels_last(&self.norm, &x, Activation::Mish) {
+            Some(y) => y,
+            None => mish(group_norm(&self.norm, x)),
         }
     }
 }
