@@ -223,6 +223,7 @@ pub(crate) fn backward(d: Depthwise, x: &[f32], weight: &[f32], g: &[f32]) -> (V
 
 #[cfg(test)]
 mod tests {
+    use super::super::tests::values;
     use super::*;
 
     /// The conv by its definition, in f64.
@@ -250,18 +251,6 @@ mod tests {
             }
         }
         y
-    }
-
-    fn values(n: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2_654_435_761).max(1);
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                (s as f32 / u32::MAX as f32) * 2.0 - 1.0
-            })
-            .collect()
     }
 
     /// EfficientNet-B0's geometries (3×3 and 5×5, stride 1 and 2 with TF-same asymmetric

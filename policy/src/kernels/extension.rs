@@ -154,11 +154,7 @@ impl FusedKernels for Flex {
         let mut y = vec![0.0f32; shape.len()];
         let (xs, gs, bs) =
             (&x.storage::<f32>()[..shape.len()], &gamma.storage::<f32>()[..shape.c], &beta.storage::<f32>()[..shape.c]);
-        let (mean, inv) = with_activation!(kind, A => if channels_last {
-            group_norm::forward_channels_last::<A>(shape, xs, gs, bs, epsilon as f32, &mut y)
-        } else {
-            group_norm::forward::<A>(shape, xs, gs, bs, epsilon as f32, &mut y)
-        });
+        let (mean, inv) = with_activation!(kind, A => group_norm::forward::<A>(shape, channels_last, xs, gs, bs, epsilon as f32, &mut y));
         let stats = Shape::new([shape.slabs()]);
         (tensor(y, x.layout().shape().clone()), tensor(mean, stats.clone()), tensor(inv, stats))
     }
@@ -183,11 +179,7 @@ impl FusedKernels for Flex {
             let xs = &x.storage::<f32>()[..len];
             let (gs, bs) = (&gamma.storage::<f32>()[..shape.c], &beta.storage::<f32>()[..shape.c]);
             let (ms, is) = (&mean.storage::<f32>()[..shape.slabs()], &inv_std.storage::<f32>()[..shape.slabs()]);
-            with_activation!(kind, A => if channels_last {
-                group_norm::backward_channels_last::<A>(shape, xs, gs, bs, ms, is, g)
-            } else {
-                group_norm::backward::<A>(shape, xs, gs, bs, ms, is, g)
-            })
+            with_activation!(kind, A => group_norm::backward::<A>(shape, channels_last, xs, gs, bs, ms, is, g))
         };
         let (dx, (dgamma, dbeta)) = match grad.try_storage_mut::<f32>() {
             Some(buf) => {

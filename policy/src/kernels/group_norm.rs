@@ -109,16 +109,32 @@ fn parameter_gradients(sums: &[(f32, f32)], c: usize) -> (Vec<f32>, Vec<f32>) {
     (dgamma, dbeta)
 }
 
-/// Channels-first forward on one (sample, group) slab; the aux result is its `(mean, 1/σ)`.
-struct ForwardFirst<'a, A> {
+/// Channels-first layout `[N, C, …]`: a slab is one (sample, group).
+struct First;
+/// Channels-last layout `[N, T, C]`: a slab is one sample.
+struct Last;
+
+/// The forward pass on one slab of layout `L`; the aux results are `(mean, 1/σ)` per group.
+struct Forward<'a, A, L> {
     gamma: &'a [f32],
     beta: &'a [f32],
     shape: Groups,
     epsilon: f32,
-    act: PhantomData<A>,
+    types: PhantomData<(A, L)>,
 }
 
-impl<A: Pointwise> SlabKernel<(f32, f32)> for ForwardFirst<'_, A> {
+/// The backward pass on one slab of layout `L`: the output gradient becomes the input's in
+/// place; the aux results are `(Σ dz, Σ dz·x̂)` per channel.
+struct Backward<'a, A, L> {
+    gamma: &'a [f32],
+    beta: &'a [f32],
+    mean: &'a [f32],
+    inv_std: &'a [f32],
+    shape: Groups,
+    types: PhantomData<(A, L)>,
+}
+
+impl<A: Pointwise> SlabKernel<(f32, f32)> for Forward<'_, A, First> {
     #[inline(always)]
     fn run(&self, i: usize, x: &[f32], y: &mut [f32], stats: &mut [(f32, f32)]) {
         let (cpg, hw) = (self.shape.channels_per_group(), self.shape.hw);
@@ -137,10 +153,13 @@ impl<A: Pointwise> SlabKernel<(f32, f32)> for ForwardFirst<'_, A> {
     }
 }
 
-/// `y = act((x − mean)/σ · γ + β)` per group; returns the per-slab `(mean, 1/σ)` that the
-/// backward pass reuses.
+/// `y = act((x − mean)/σ · γ + β)` per group, on an `[N, C, …]` map or, `channels_last`, on an
+/// `[N, T, C]` one (`shape.hw` is `T`; the UNet's layout, where a group is a block of columns,
+/// so the sums run down the rows per channel, vectorised across channels, and are then added per
+/// group). Returns the per-(sample, group) `(mean, 1/σ)` that the backward pass reuses.
 pub(crate) fn forward<A: Pointwise>(
     shape: Groups,
+    channels_last: bool,
     x: &[f32],
     gamma: &[f32],
     beta: &[f32],
@@ -150,23 +169,18 @@ pub(crate) fn forward<A: Pointwise>(
     debug_assert!(x.len() == shape.len() && y.len() == shape.len());
     debug_assert!(gamma.len() == shape.c && beta.len() == shape.c);
     let mut stats = vec![(0.0f32, 0.0f32); shape.slabs()];
-    let kernel = ForwardFirst::<A> { gamma, beta, shape, epsilon, act: PhantomData };
-    for_each_slab(&kernel, (x, shape.slab()), (y, shape.slab()), (&mut stats, 1));
+    if channels_last {
+        let kernel = Forward::<A, Last> { gamma, beta, shape, epsilon, types: PhantomData };
+        let sample = shape.hw * shape.c;
+        for_each_slab(&kernel, (x, sample), (y, sample), (&mut stats, shape.groups));
+    } else {
+        let kernel = Forward::<A, First> { gamma, beta, shape, epsilon, types: PhantomData };
+        for_each_slab(&kernel, (x, shape.slab()), (y, shape.slab()), (&mut stats, 1));
+    }
     stats.into_iter().unzip()
 }
 
-/// Channels-first backward on one slab: the output gradient becomes the input's in place; the
-/// aux results are the slab's per-channel `(Σ dz, Σ dz·x̂)`.
-struct BackwardFirst<'a, A> {
-    gamma: &'a [f32],
-    beta: &'a [f32],
-    mean: &'a [f32],
-    inv_std: &'a [f32],
-    shape: Groups,
-    act: PhantomData<A>,
-}
-
-impl<A: Pointwise> SlabKernel<(f32, f32)> for BackwardFirst<'_, A> {
+impl<A: Pointwise> SlabKernel<(f32, f32)> for Backward<'_, A, First> {
     #[inline(always)]
     fn run(&self, i: usize, x: &[f32], g: &mut [f32], channel: &mut [(f32, f32)]) {
         let (cpg, hw) = (self.shape.channels_per_group(), self.shape.hw);
@@ -193,14 +207,15 @@ impl<A: Pointwise> SlabKernel<(f32, f32)> for BackwardFirst<'_, A> {
     }
 }
 
-/// The gradients of [`forward`]: `g` (the output's gradient) becomes the input's, and the
-/// returned pair is `(dγ, dβ)`.
+/// The gradients of [`forward`] (same layout): `g` (the output's gradient) becomes the input's,
+/// and the returned pair is `(dγ, dβ)`.
 ///
 /// With `dz = act'(z)·g` and `x̂ = (x − mean)/σ`, per channel `dβ = Σ dz`, `dγ = Σ dz·x̂`, and
 /// per group `dx = (γ·dz − mean(γ·dz) − x̂·mean(γ·dz·x̂)) / σ`.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward<A: Pointwise>(
     shape: Groups,
+    channels_last: bool,
     x: &[f32],
     gamma: &[f32],
     beta: &[f32],
@@ -210,25 +225,22 @@ pub(crate) fn backward<A: Pointwise>(
 ) -> (Vec<f32>, Vec<f32>) {
     debug_assert!(x.len() == shape.len() && g.len() == shape.len());
     debug_assert!(mean.len() == shape.slabs() && inv_std.len() == shape.slabs());
-    // Per (sample, channel) sums, reduced over samples at the end (deterministic order).
+    // Per (sample, channel) sums, reduced over samples at the end (deterministic order). `g` is
+    // both read and written: it goes in as the output slab, with `x` as the input.
     let mut sums = vec![(0.0f32, 0.0f32); shape.n * shape.c];
-    let kernel = BackwardFirst::<A> { gamma, beta, mean, inv_std, shape, act: PhantomData };
-    let cpg = shape.channels_per_group();
-    // `g` is both read and written: it goes in as the output slab, with `x` as the input.
-    for_each_slab(&kernel, (x, shape.slab()), (g, shape.slab()), (&mut sums, cpg));
+    if channels_last {
+        let kernel = Backward::<A, Last> { gamma, beta, mean, inv_std, shape, types: PhantomData };
+        let sample = shape.hw * shape.c;
+        for_each_slab(&kernel, (x, sample), (g, sample), (&mut sums, shape.c));
+    } else {
+        let kernel = Backward::<A, First> { gamma, beta, mean, inv_std, shape, types: PhantomData };
+        let cpg = shape.channels_per_group();
+        for_each_slab(&kernel, (x, shape.slab()), (g, shape.slab()), (&mut sums, cpg));
+    }
     parameter_gradients(&sums, shape.c)
 }
 
-/// Channels-last forward on one sample `[T, C]`; the aux results are its groups' `(mean, 1/σ)`.
-struct ForwardLast<'a, A> {
-    gamma: &'a [f32],
-    beta: &'a [f32],
-    shape: Groups,
-    epsilon: f32,
-    act: PhantomData<A>,
-}
-
-impl<A: Pointwise> SlabKernel<(f32, f32)> for ForwardLast<'_, A> {
+impl<A: Pointwise> SlabKernel<(f32, f32)> for Forward<'_, A, Last> {
     #[inline(always)]
     fn run(&self, _: usize, x: &[f32], y: &mut [f32], stats: &mut [(f32, f32)]) {
         let (c, cpg) = (self.shape.c, self.shape.channels_per_group());
@@ -267,37 +279,7 @@ impl<A: Pointwise> SlabKernel<(f32, f32)> for ForwardLast<'_, A> {
     }
 }
 
-/// [`forward`] on a channels-last map `[N, T, C]` (`shape.hw` is `T`), the UNet's layout: a
-/// group is a block of columns, so the sums run down the rows per channel (vectorised across
-/// channels) and are then added per group.
-pub(crate) fn forward_channels_last<A: Pointwise>(
-    shape: Groups,
-    x: &[f32],
-    gamma: &[f32],
-    beta: &[f32],
-    epsilon: f32,
-    y: &mut [f32],
-) -> (Vec<f32>, Vec<f32>) {
-    debug_assert!(x.len() == shape.len() && y.len() == shape.len());
-    debug_assert!(gamma.len() == shape.c && beta.len() == shape.c);
-    let mut stats = vec![(0.0f32, 0.0f32); shape.slabs()];
-    let kernel = ForwardLast::<A> { gamma, beta, shape, epsilon, act: PhantomData };
-    let sample = shape.hw * shape.c;
-    for_each_slab(&kernel, (x, sample), (y, sample), (&mut stats, shape.groups));
-    stats.into_iter().unzip()
-}
-
-/// Channels-last backward on one sample; the aux results are its per-channel `(Σ dz, Σ dz·x̂)`.
-struct BackwardLast<'a, A> {
-    gamma: &'a [f32],
-    beta: &'a [f32],
-    mean: &'a [f32],
-    inv_std: &'a [f32],
-    shape: Groups,
-    act: PhantomData<A>,
-}
-
-impl<A: Pointwise> SlabKernel<(f32, f32)> for BackwardLast<'_, A> {
+impl<A: Pointwise> SlabKernel<(f32, f32)> for Backward<'_, A, Last> {
     #[inline(always)]
     fn run(&self, i: usize, x: &[f32], g: &mut [f32], channel: &mut [(f32, f32)]) {
         let (c, cpg, groups) = (self.shape.c, self.shape.channels_per_group(), self.shape.groups);
@@ -344,26 +326,6 @@ impl<A: Pointwise> SlabKernel<(f32, f32)> for BackwardLast<'_, A> {
     }
 }
 
-/// [`backward`] on a channels-last map `[N, T, C]`, as [`forward_channels_last`].
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn backward_channels_last<A: Pointwise>(
-    shape: Groups,
-    x: &[f32],
-    gamma: &[f32],
-    beta: &[f32],
-    mean: &[f32],
-    inv_std: &[f32],
-    g: &mut [f32],
-) -> (Vec<f32>, Vec<f32>) {
-    debug_assert!(x.len() == shape.len() && g.len() == shape.len());
-    debug_assert!(mean.len() == shape.slabs() && inv_std.len() == shape.slabs());
-    let mut sums = vec![(0.0f32, 0.0f32); shape.n * shape.c];
-    let kernel = BackwardLast::<A> { gamma, beta, mean, inv_std, shape, act: PhantomData };
-    let sample = shape.hw * shape.c;
-    for_each_slab(&kernel, (x, sample), (g, sample), (&mut sums, shape.c));
-    parameter_gradients(&sums, shape.c)
-}
-
 #[cfg(test)]
 mod tests {
     use super::super::elementwise::{Mish, Swish};
@@ -396,16 +358,7 @@ mod tests {
     }
 
     fn values(n: usize, seed: u32, scale: f32, offset: f32) -> Vec<f32> {
-        // A small deterministic generator (xorshift) is enough for test data.
-        let mut s = seed.wrapping_mul(2_654_435_761).max(1);
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 17;
-                s ^= s << 5;
-                offset + scale * ((s as f32 / u32::MAX as f32) * 2.0 - 1.0)
-            })
-            .collect()
+        super::super::tests::values(n, seed).into_iter().map(|v| offset + scale * v).collect()
     }
 
     #[test]
@@ -422,14 +375,14 @@ mod tests {
             let (xd, gd, bd, wd) = (f64s(&x), f64s(&gamma), f64s(&beta), f64s(&w));
 
             let mut y = vec![0.0; shape.len()];
-            let (mean, inv) = forward::<Swish>(shape, &x, &gamma, &beta, 1e-5, &mut y);
+            let (mean, inv) = forward::<Swish>(shape, false, &x, &gamma, &beta, 1e-5, &mut y);
             let want = reference(shape, &xd, &gd, &bd, silu);
             for (a, b) in y.iter().zip(&want) {
                 assert!((f64::from(*a) - b).abs() < 2e-5 * b.abs().max(1.0), "forward: {a} against {b}");
             }
 
             let mut g = w.clone();
-            let (dgamma, dbeta) = backward::<Swish>(shape, &x, &gamma, &beta, &mean, &inv, &mut g);
+            let (dgamma, dbeta) = backward::<Swish>(shape, false, &x, &gamma, &beta, &mean, &inv, &mut g);
             let loss = |x: &[f64], gamma: &[f64], beta: &[f64]| -> f64 {
                 reference(shape, x, gamma, beta, silu).iter().zip(&wd).map(|(y, w)| y * w).sum()
             };
@@ -486,8 +439,8 @@ mod tests {
                 out
             };
             let (mut y_last, mut y_first) = (vec![0.0; shape.len()], vec![0.0; shape.len()]);
-            let (m_l, i_l) = forward_channels_last::<Mish>(shape, &x_last, &gamma, &beta, 1e-5, &mut y_last);
-            let (m_f, i_f) = forward::<Mish>(shape, &first(&x_last), &gamma, &beta, 1e-5, &mut y_first);
+            let (m_l, i_l) = forward::<Mish>(shape, true, &x_last, &gamma, &beta, 1e-5, &mut y_last);
+            let (m_f, i_f) = forward::<Mish>(shape, false, &first(&x_last), &gamma, &beta, 1e-5, &mut y_first);
             let close = |a: &[f32], b: &[f32], tol: f32, what: &str| {
                 for (i, (p, q)) in a.iter().zip(b).enumerate() {
                     assert!((p - q).abs() <= tol * q.abs().max(1.0), "{what}[{i}]: {p} against {q}");
@@ -497,8 +450,9 @@ mod tests {
             close(&m_l, &m_f, 1e-5, "mean");
             close(&i_l, &i_f, 1e-5, "1/σ");
             let (mut dx_last, mut dx_first) = (g_last.clone(), first(&g_last));
-            let (dg_l, db_l) = backward_channels_last::<Mish>(shape, &x_last, &gamma, &beta, &m_l, &i_l, &mut dx_last);
-            let (dg_f, db_f) = backward::<Mish>(shape, &first(&x_last), &gamma, &beta, &m_f, &i_f, &mut dx_first);
+            let (dg_l, db_l) = backward::<Mish>(shape, true, &x_last, &gamma, &beta, &m_l, &i_l, &mut dx_last);
+            let (dg_f, db_f) =
+                backward::<Mish>(shape, false, &first(&x_last), &gamma, &beta, &m_f, &i_f, &mut dx_first);
             close(&first(&dx_last), &dx_first, 1e-4, "dx");
             close(&dg_l, &dg_f, 1e-4, "dγ");
             close(&db_l, &db_f, 1e-4, "dβ");

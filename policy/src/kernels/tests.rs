@@ -6,6 +6,20 @@ use burn::tensor::{Device, Distribution, Tensor};
 
 use super::{composed_mish, composed_swish, mish, swish};
 
+/// `n` values in [−1, 1] from a xorshift generator seeded with `seed`: deterministic test data
+/// for the slice kernels' tests.
+pub(super) fn values(n: usize, seed: u32) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(2_654_435_761).max(1);
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            (s as f32 / u32::MAX as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
 fn assert_close(what: &str, a: &[f32], b: &[f32], tol: f32) {
     assert_eq!(a.len(), b.len(), "{what}: lengths");
     assert!(!a.is_empty(), "{what}: empty");
