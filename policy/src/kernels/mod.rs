@@ -1,13 +1,18 @@
 //! Fused CPU kernels for the flex backend: the policy's activations (SiLU in the encoder, Mish in
-//! the UNet) and the encoder's GroupNorm-then-activation, each as one vectorised kernel forward
-//! and one backward, where Burn's composed forms take four to twenty single-threaded passes
-//! (burn-flex calls libm's `expf` per element, and every op is its own pass over memory).
+//! the UNet), GroupNorm followed by its activation (channels-first in the encoders,
+//! channels-last in the UNet) and the depthwise convs, each as one vectorised kernel forward and
+//! one backward, where Burn's composed forms take four to twenty passes (burn-flex calls libm's
+//! `expf` per element, and every op is its own pass over memory, recorded for backward).
 //!
-//! Each function here is the one way the model computes its activation: on a flex device with
-//! f32 data it runs the fused kernel ([`extension`], a Burn backend extension with its own
-//! backward), elsewhere (libtorch, CUDA) or when switched off with [`set_fused_kernels`] the
-//! composed Burn form. Both compute the same function: the composed form to f32 rounding, the
-//! kernel within a few ulp of it (`elementwise`'s and `group_norm`'s tests pin both against f64).
+//! Each function here is the one way the model computes its op on flex f32: the fused kernel
+//! ([`extension`], a Burn backend extension with its own backward); elsewhere (libtorch, CUDA)
+//! or when switched off with [`set_fused_kernels`], the composed Burn form (the activations'
+//! here, the others' in the callers). Both compute the same function, the kernel within a few
+//! ulp (`elementwise`'s, `group_norm`'s and `depthwise`'s tests pin them against f64 and
+//! `tests` against the composed forms, values and gradients).
+//!
+//! Measured (docs/trainer.md, docs/agent.md): the `small` training step 403 → 336 ms, the
+//! `reference` control tick's median 179 → 158 ms; the encoder alone does not change.
 
 mod depthwise;
 mod elementwise;
