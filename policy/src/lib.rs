@@ -19,7 +19,8 @@
 //! - [`inference`]: `Policy`: encode once, generate N action chunks, predict goal distances.
 //! - [`navigate`]: the deployment loop — topological-map localisation, sub-goals, PD controller.
 //! - [`checkpoint`]: strict safetensors + JSON sidecar I/O, atomic writes.
-//! - `kernels`: fused SiLU/Mish kernels (forward and backward) for the CPU backend.
+//! - `kernels`: fused CPU kernels (SiLU, Mish, GroupNorm + activation, depthwise conv; forward
+//!   and backward) for the flex backend; [`set_fused_kernels`] switches them off.
 //! - [`torch_state`]: official PyTorch state dicts (`.pth`, safetensors) in and out, strictly.
 //!
 //! The crate never picks a device: callers pass a `burn::tensor::Device` (see [`device`]).

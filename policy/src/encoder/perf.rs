@@ -127,6 +127,7 @@ fn profile_backbone_layers() {
             eprintln!("{k:>24} {md:9.2} {mn:9.2} {:6.1}", 100.0 * mn / min);
         }
     }
+    crate::kernels::set_fused_kernels(true);
 }
 
 /// Times each closure `reps` times, interleaved, and prints the wall-clock median and minimum

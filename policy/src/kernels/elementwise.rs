@@ -1,6 +1,6 @@
 //! The element-wise maths of the fused activations, on plain `f32` slices: branch-free scalar
-//! code that the compiler vectorises once [`pulp`] has switched on the CPU's vector units
-//! (AVX2 + FMA or AVX-512, detected at run time), split across the rayon pool for large tensors.
+//! code that the compiler vectorises inside `simd`'s dispatch (AVX2 + FMA or AVX-512, detected
+//! at run time), split across the rayon pool for large tensors.
 //!
 //! burn-flex runs `exp` as one libm call per element and each Burn op as its own pass over
 //! memory; a SiLU built from Burn ops costs four passes and a scalar `exp`. Here one pass reads
@@ -91,11 +91,8 @@ pub(crate) fn mish_grad(x: f32, g: f32) -> f32 {
 
 /// An element-wise activation as a type: kernels are generic over it, so each activation gets
 /// its own vectorised loop with [`forward`](Self::forward) / [`backward`](Self::backward)
-/// inlined. (Passed as a fn item instead, the call goes through a `FnOnce` shim that the
-/// compiler may leave out of line, compiled without the vector unit's features, where every
-/// `mul_add` is a call to software `fmaf`: measured 4.7× slower than Burn's composed ops.
-/// Hence also no `mul_add` in the kernels: where a body is not inlined into the vectorised
-/// context, plain `a * b + c` still compiles to baseline SSE2 vector code.)
+/// inlined (a fn item would be called through a `FnOnce` shim the compiler may leave out of the
+/// vectorised context; see `simd`).
 pub(crate) trait Pointwise: Copy + Send + Sync + 'static {
     /// `act(x)`.
     fn forward(x: f32) -> f32;

@@ -1,7 +1,7 @@
 //! The fused kernels as a Burn backend extension: one trait with a flex implementation (the
-//! slice kernels of [`elementwise`] and [`group_norm`] on the tensors' own buffers) and an
-//! autodiff implementation whose backward pass is one fused kernel too, instead of the many
-//! recorded element-wise ops a composed SiLU, Mish or GroupNorm leaves for backward.
+//! slice kernels of [`elementwise`], [`group_norm`] and [`depthwise`] on the tensors' data) and
+//! an autodiff implementation whose backward pass is one fused kernel too, instead of the many
+//! recorded ops a composed SiLU, Mish, GroupNorm or depthwise conv leaves for backward.
 //!
 //! Only flex is routed here (see [`super::on_flex_f32`]); other backends keep the composed
 //! forms, which their own kernels run well.
@@ -25,10 +25,10 @@ type Three<B> = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>);
 
 #[backend_extension(Flex, Autodiff)]
 pub(crate) trait FusedKernels: Backend {
-    /// `act(x)`, element-wise; `kind` is an [`Activation`] code.
-    fn fused_activation(x: FloatTensor<Self>, kind: u8) -> FloatTensor<Self>;
+    /// `act(x)`, element-wise.
+    fn fused_activation(x: FloatTensor<Self>, kind: Activation) -> FloatTensor<Self>;
     /// `act'(x) · grad`, element-wise.
-    fn fused_activation_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>, kind: u8) -> FloatTensor<Self>;
+    fn fused_activation_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>, kind: Activation) -> FloatTensor<Self>;
     /// `act(GroupNorm(x))` with per-channel `gamma`, `beta` on an `[N, C, …]` map, or on an
     /// `[N, …, C]` one when `channels_last`: the output, and the per-(sample, group) mean and
     /// 1/σ (`[N·G]` each) its backward reuses.
@@ -39,7 +39,7 @@ pub(crate) trait FusedKernels: Backend {
         groups: usize,
         channels_last: bool,
         epsilon: f64,
-        kind: u8,
+        kind: Activation,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
     /// The gradients `(dx, dγ, dβ)` of [`fused_group_norm`](FusedKernels::fused_group_norm) for
     /// the output gradient `grad`.
@@ -53,7 +53,7 @@ pub(crate) trait FusedKernels: Backend {
         grad: FloatTensor<Self>,
         groups: usize,
         channels_last: bool,
-        kind: u8,
+        kind: Activation,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
     /// A depthwise conv of the NCHW map `x` (the geometry `d` matches its shape), `weight`
     /// `[C, 1, kh, kw]`, `bias` `[C]`.
@@ -97,10 +97,10 @@ fn groups_of(x: &FlexTensor, groups: usize, channels_last: bool) -> Groups {
 }
 
 /// Evaluates `$body` with the type `$a` bound to the [`Pointwise`](elementwise::Pointwise)
-/// activation of `kind`, so that each activation gets its own monomorphised kernel.
+/// activation `kind`, so that each activation gets its own monomorphised kernel.
 macro_rules! with_activation {
     ($kind:expr, $a:ident => $body:expr) => {
-        match Activation::from_code($kind) {
+        match $kind {
             Activation::Identity => {
                 type $a = elementwise::Identity;
                 $body
@@ -118,7 +118,7 @@ macro_rules! with_activation {
 }
 
 impl FusedKernels for Flex {
-    fn fused_activation(x: FlexTensor, kind: u8) -> FlexTensor {
+    fn fused_activation(x: FlexTensor, kind: Activation) -> FlexTensor {
         let x = contiguous(x);
         let n = x.layout().num_elements();
         let mut out = vec![0.0f32; n];
@@ -126,7 +126,7 @@ impl FusedKernels for Flex {
         tensor(out, x.layout().shape().clone())
     }
 
-    fn fused_activation_backward(x: FlexTensor, grad: FlexTensor, kind: u8) -> FlexTensor {
+    fn fused_activation_backward(x: FlexTensor, grad: FlexTensor, kind: Activation) -> FlexTensor {
         let x = contiguous(x);
         let mut grad = contiguous(grad);
         let n = x.layout().num_elements();
@@ -147,7 +147,7 @@ impl FusedKernels for Flex {
         groups: usize,
         channels_last: bool,
         epsilon: f64,
-        kind: u8,
+        kind: Activation,
     ) -> Three<Self> {
         let (x, gamma, beta) = (contiguous(x), contiguous(gamma), contiguous(beta));
         let shape = groups_of(&x, groups, channels_last);
@@ -168,7 +168,7 @@ impl FusedKernels for Flex {
         grad: FlexTensor,
         groups: usize,
         channels_last: bool,
-        kind: u8,
+        kind: Activation,
     ) -> Three<Self> {
         let (x, gamma, beta) = (contiguous(x), contiguous(gamma), contiguous(beta));
         let (mean, inv_std) = (contiguous(mean), contiguous(inv_std));
@@ -234,7 +234,7 @@ impl FusedKernels for Flex {
 struct FusedActivationBackward;
 
 impl<B: Backend + FusedKernels> Backward<B, 1> for FusedActivationBackward {
-    type State = (FloatTensor<B>, u8);
+    type State = (FloatTensor<B>, Activation);
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let (x, kind) = ops.state;
@@ -249,7 +249,7 @@ struct FusedGroupNormBackward;
 /// What [`FusedGroupNormBackward`] keeps: `x, γ, β, mean, 1/σ, (groups, channels last,
 /// activation code)`.
 type GroupNormState<B> =
-    (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, (usize, bool, u8));
+    (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, (usize, bool, Activation));
 
 impl<B: Backend + FusedKernels> Backward<B, 3> for FusedGroupNormBackward {
     type State = GroupNormState<B>;
@@ -289,7 +289,7 @@ impl<B: Backend + FusedKernels> Backward<B, 3> for FusedDepthwiseBackward {
 }
 
 impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff<B, C> {
-    fn fused_activation(x: FloatTensor<Self>, kind: u8) -> FloatTensor<Self> {
+    fn fused_activation(x: FloatTensor<Self>, kind: Activation) -> FloatTensor<Self> {
         // Compute-bound: the backward keeps the input rather than recomputing anything.
         match FusedActivationBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
@@ -301,7 +301,7 @@ impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff
         }
     }
 
-    fn fused_activation_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>, kind: u8) -> FloatTensor<Self> {
+    fn fused_activation_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>, kind: Activation) -> FloatTensor<Self> {
         // Not differentiated again (no second-order use in the policy): a constant result.
         Self::from_inner(B::fused_activation_backward(x.into_primitive(), grad.into_primitive(), kind))
     }
@@ -313,7 +313,7 @@ impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff
         groups: usize,
         channels_last: bool,
         epsilon: f64,
-        kind: u8,
+        kind: Activation,
     ) -> Three<Self> {
         let prep = FusedGroupNormBackward.prepare::<C>([x.node(), gamma.node(), beta.node()]).compute_bound();
         let (x, gamma, beta) = (x.into_primitive(), gamma.into_primitive(), beta.into_primitive());
@@ -340,7 +340,7 @@ impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff
         grad: FloatTensor<Self>,
         groups: usize,
         channels_last: bool,
-        kind: u8,
+        kind: Activation,
     ) -> Three<Self> {
         // A constant result, as the activation's backward above.
         let (dx, dgamma, dbeta) = B::fused_group_norm_backward(

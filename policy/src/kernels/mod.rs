@@ -29,7 +29,7 @@ use burn::tensor::{DType, Tensor};
 
 use extension::FusedKernels;
 
-/// The activation a fused kernel applies; its `u8` code crosses the backend-extension boundary.
+/// The activation a fused kernel applies (passed through the backend extension as is).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Activation {
     /// No activation (a plain GroupNorm).
@@ -41,19 +41,6 @@ pub(crate) enum Activation {
 }
 
 impl Activation {
-    fn code(self) -> u8 {
-        self as u8
-    }
-
-    /// The inverse of [`code`](Self::code); codes only ever come from `code`.
-    fn from_code(code: u8) -> Self {
-        match code {
-            1 => Self::Swish,
-            2 => Self::Mish,
-            _ => Self::Identity,
-        }
-    }
-
     /// The activation on a tensor (fused where it can be).
     pub(crate) fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
         match self {
@@ -66,15 +53,15 @@ impl Activation {
 
 static FUSED: AtomicBool = AtomicBool::new(true);
 
-/// Turns the fused kernels on (the default) or off for the whole process; off, every activation
-/// and GroupNorm takes the composed Burn form. For side-by-side benchmarks; tests compare the two
+/// Turns the fused kernels on (the default) or off for the whole process; off, every activation,
+/// GroupNorm and depthwise conv takes the composed Burn form. For side-by-side benchmarks; tests compare the two
 /// forms directly instead, since flipping a process-wide switch would race with other tests.
 pub fn set_fused_kernels(on: bool) {
     FUSED.store(on, Ordering::Relaxed);
 }
 
 /// Whether the fused kernels are on (see [`set_fused_kernels`]).
-pub fn fused_kernels() -> bool {
+fn fused_kernels() -> bool {
     FUSED.load(Ordering::Relaxed)
 }
 
@@ -84,7 +71,7 @@ fn on_flex_f32<const D: usize>(x: &Tensor<D>) -> bool {
 }
 
 fn fused<const D: usize>(x: Tensor<D>, kind: Activation) -> Tensor<D> {
-    Tensor::from_dispatch(Dispatch::fused_activation(x.into_dispatch(), kind.code()))
+    Tensor::from_dispatch(Dispatch::fused_activation(x.into_dispatch(), kind))
 }
 
 /// `act(gn(x))` on an NCHW map as one fused kernel each way, or `None` where the kernel does
@@ -117,7 +104,7 @@ fn fused_group_norm_any<const D: usize>(
         gn.num_groups,
         channels_last,
         gn.epsilon,
-        act.code(),
+        act,
     );
     Some(Tensor::from_dispatch(y))
 }
