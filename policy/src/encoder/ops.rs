@@ -109,39 +109,13 @@ pub(crate) fn conv1x1(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     y.reshape([n, c_out, h, w])
 }
 
-/// An ungrouped, undilated k×k conv with explicit padding as an explicit im2col and one
-/// batched matrix product, for training: Burn's conv backward computes the weight gradient as
-/// a conv whose kernel is the output gradient, a map-sized kernel run by a slow direct loop on
-/// flex, while here it is a matrix product (gemm).
-///
-/// The columns `[N, C·k·k, H_out·W_out]` (the weight's own order) are the padded map's windows
-/// as strided views (`unfold` on both sides, no copy), copied once into that order. Their
-/// backward, needed only when the input itself needs a gradient, is slow (Burn's `unfold`
-/// backward assigns window by window): use this where the input is data. Gathering the columns
-/// with `select` through an index table, or as k·k narrowed windows, was measured slower too.
-///
-/// Same sums as the conv, in another order. `None` when the conv is grouped, dilated or uses
-/// `Same` padding (the caller falls back to the conv op).
-pub(crate) fn conv_im2col(conv: &Conv2d, x: Tensor<4>) -> Option<Tensor<4>> {
-    let [n, c, h, w] = x.dims();
-    let [c_out, c_in, kh, kw] = conv.weight.dims();
-    let padding = explicit_padding(conv)?;
-    if conv.groups != 1 || conv.dilation != [1, 1] || c_in != c {
-        return None;
+/// A dense conv: on flex with the fused weight gradient ([`kernels::fused_conv2d`]), elsewhere
+/// (and for `Same` padding) Burn's.
+pub(crate) fn dense_conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    match explicit_padding(conv).and_then(|padding| kernels::fused_conv2d(conv, &x, padding)) {
+        Some(y) => y,
+        None => conv.forward(x),
     }
-    let [sh, sw] = conv.stride;
-    let [ho, wo] = conv_out_size(conv, [h, w], padding);
-    let [top, left, bottom, right] = padding;
-    // Windows as strided views, [N, C, H_out, W_out, kh, kw], then one copy into column order.
-    let rows: Tensor<5> = x.pad([(top, bottom), (left, right)], PadMode::Constant(0.0)).unfold(2, kh, sh);
-    let windows: Tensor<6> = rows.unfold(3, kw, sw);
-    let columns = windows.permute([0, 1, 4, 5, 2, 3]).reshape([n, c * kh * kw, ho * wo]);
-    let y = conv.weight.val().reshape([1, c_out, c * kh * kw]).matmul(columns);
-    let y = match &conv.bias {
-        Some(bias) => y + bias.val().reshape([1, c_out, 1]),
-        None => y,
-    };
-    Some(y.reshape([n, c_out, ho, wo]))
 }
 
 /// A 1×1 conv applied to pooled features `[N, C]` as `x · Wᵀ + b` (5× faster than running the
@@ -504,56 +478,6 @@ mod tests {
             }
             assert!(max_rel(depthwise(&conv, x), want) < 1e-5, "dispatch {n} {c} {side} k{k} s{s}");
         }
-    }
-
-    #[test]
-    fn im2col_conv_matches_the_conv_and_its_gradients() {
-        use burn::nn::conv::Conv2dConfig;
-        // (N, C_in, C_out, H, W, k, stride, padding top/left/bottom/right, bias)
-        let cases = [
-            (2, 3, 16, 96, 96, 3, 2, [1, 1, 1, 1], false),
-            (3, 6, 8, 9, 7, 3, 2, [1, 1, 1, 1], true),
-            (2, 4, 5, 8, 8, 3, 1, [1, 1, 1, 1], false),
-            (1, 2, 3, 11, 6, 5, 2, [2, 1, 0, 2], true),
-            (2, 3, 4, 7, 7, 1, 1, [0, 0, 0, 0], false),
-            (2, 3, 4, 10, 10, 4, 3, [0, 0, 0, 0], true),
-        ];
-        let dev = Device::flex().autodiff();
-        for (n, ci, co, h, w, k, s, [top, left, bottom, right], bias) in cases {
-            let name = format!("{n} {ci}->{co} {h}x{w} k{k} s{s} pad {top},{left},{bottom},{right}");
-            let conv = Conv2dConfig::new([ci, co], [k, k])
-                .with_stride([s, s])
-                .with_padding(PaddingConfig2d::Explicit(top, left, bottom, right))
-                .with_bias(bias)
-                .init(&dev);
-            let x = Tensor::<4>::random([n, ci, h, w], Distribution::Normal(0.0, 1.0), &dev).require_grad();
-            {
-                let form = conv_im2col;
-                let want = conv.forward(x.clone());
-                let got = form(&conv, x.clone()).unwrap();
-                assert_eq!(got.dims(), want.dims(), "{name}");
-                assert!(max_rel(got.clone(), want.clone()) < 1e-5, "{name}");
-                // The same upstream gradient through both: equal input and weight gradients.
-                let upstream = Tensor::<4>::random(want.dims(), Distribution::Normal(0.0, 1.0), &dev);
-                let g_want = (want * upstream.clone()).sum().backward();
-                let g_got = (got * upstream).sum().backward();
-                let grad_x = |g| x.grad(g).unwrap();
-                assert!(max_rel(grad_x(&g_got), grad_x(&g_want)) < 1e-4, "{name}: input gradient");
-                let grad_w = |g| conv.weight.grad(g).unwrap();
-                // Each weight gradient sums N·H_out·W_out products (4608 in the first case): judged
-                // against the gradient's scale, as f32 sums in two orders differ by that much.
-                let (got_w, want_w) =
-                    (grad_w(&g_got).try_to_vec_as::<f32>().unwrap(), grad_w(&g_want).try_to_vec_as::<f32>().unwrap());
-                let scale = want_w.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-                let worst = got_w.iter().zip(&want_w).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
-                assert!(worst / scale < 1e-5, "{name}: weight gradient off by {worst} at scale {scale}");
-            }
-        }
-        // Grouped or dilated convs are not its job.
-        let grouped = Conv2dConfig::new([4, 4], [3, 3]).with_groups(2).init(&dev);
-        assert!(conv_im2col(&grouped, Tensor::zeros([1, 4, 5, 5], &dev)).is_none());
-        let dilated = Conv2dConfig::new([4, 4], [3, 3]).with_dilation([2, 2]).init(&dev);
-        assert!(conv_im2col(&dilated, Tensor::zeros([1, 4, 9, 9], &dev)).is_none());
     }
 
     #[test]

@@ -551,7 +551,7 @@ fn fusion_cost() {
 
 /// The small preset's 3×3 stride-2 convs at training sizes (B = 32: 128 frames, 32 goal
 /// pairs), forward + backward (with and without the input gradient), and forward alone for
-/// inference sizes: Burn's conv against [`super::ops::conv_im2col`].
+/// inference sizes: Burn's conv against [`crate::kernels::fused_conv2d`].
 #[test]
 #[ignore]
 fn small_cnn_conv_variants() {
@@ -569,6 +569,7 @@ fn small_cnn_conv_variants() {
                     .init(&dev);
                 let x = Tensor::<4>::random([n, ci, side, side], Distribution::Normal(0.0, 1.0), &dev);
                 let xg = if training { x.clone().require_grad() } else { x.clone() };
+                let fused = |x: &Tensor<4>| crate::kernels::fused_conv2d(&conv, x, [1, 1, 1, 1]).unwrap();
                 let run = |y: Tensor<4>| {
                     if training {
                         drop(y.sum().backward());
@@ -582,7 +583,8 @@ fn small_cnn_conv_variants() {
                         ("burn conv", &|| run(conv.forward(x.clone()))),
                         ("burn conv, input gradient too", &|| run(conv.forward(xg.clone()))),
                         ("burn conv forward", &|| sync(&conv.forward(x.clone()))),
-                        ("ops::conv_im2col", &|| run(super::ops::conv_im2col(&conv, x.clone()).unwrap())),
+                        ("fused conv", &|| run(fused(&x))),
+                        ("fused conv, input gradient too", &|| run(fused(&xg))),
                     ],
                     5,
                 );

@@ -7,7 +7,7 @@ use burn::nn::{Dropout, DropoutConfig, GroupNorm, GroupNormConfig, PaddingConfig
 use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Tensor};
 
-use super::ops::{conv_im2col, group_norm_then};
+use super::ops::{dense_conv, group_norm_then};
 use crate::dropout::dropout;
 use crate::kernels::Activation;
 
@@ -70,33 +70,14 @@ impl SmallCnn {
     /// - output: `[N, feature_dim]`
     pub fn forward(&self, input: Tensor<4>) -> Tensor<2> {
         let mut x = input;
-        for (i, stage) in self.stages.iter().enumerate() {
-            let y = match i {
-                0 => first_conv(&stage.conv, x),
-                _ => stage.conv.forward(x),
-            };
+        for stage in &self.stages {
+            let y = dense_conv(&stage.conv, x);
             x = group_norm_then(&stage.norm, y, Activation::Swish);
         }
         let pooled = adaptive_avg_pool2d(x, [1, 1]);
         let [n, c, _, _] = pooled.dims();
         dropout(&self.dropout, pooled.reshape([n, c]))
     }
-}
-
-/// The first stage's conv, whose input is the images. In training, as an explicit im2col and
-/// one matrix product ([`conv_im2col`]): measured on flex (one thread, 128 frames of 96×96,
-/// forward + weight gradient, `encoder::perf::small_cnn_conv_variants`) 98 ms against Burn's
-/// conv's 213 ms. The later stages need their input gradient too, which makes it slower than
-/// Burn's conv (used on the first two stages, the 2-shard `small` step took 677 ms against
-/// 366 ms); in inference Burn's conv is 1.1–2× faster. Both are correct for any input; only the
-/// cost differs.
-fn first_conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    if x.device().is_autodiff()
-        && let Some(y) = conv_im2col(conv, x.clone())
-    {
-        return y;
-    }
-    conv.forward(x)
 }
 
 #[cfg(test)]

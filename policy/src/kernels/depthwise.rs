@@ -7,63 +7,8 @@
 //! over the groups for the weight gradient) is 5–8× its forward. Here both directions are one
 //! pass over the planes.
 
+use super::conv_geometry::ConvGeometry;
 use super::simd::{SlabKernel, for_each_slab};
-
-/// The geometry of a depthwise conv: input `[n, c, h, w]`, kernel `kh × kw`, stride, dilation,
-/// padding `[top, left, bottom, right]` (TF "same" padding is asymmetric).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) struct Depthwise {
-    pub n: usize,
-    pub c: usize,
-    pub h: usize,
-    pub w: usize,
-    pub kernel: [usize; 2],
-    pub stride: [usize; 2],
-    pub dilation: [usize; 2],
-    pub padding: [usize; 4],
-}
-
-impl Depthwise {
-    /// The output map's `[h, w]`; `None` if the kernel does not fit the padded input.
-    pub(crate) fn output(&self) -> Option<[usize; 2]> {
-        let [kh, kw] = self.kernel;
-        let [sh, sw] = self.stride;
-        let [dh, dw] = self.dilation;
-        let [top, left, bottom, right] = self.padding;
-        let span_h = dh * kh.checked_sub(1)? + 1;
-        let span_w = dw * kw.checked_sub(1)? + 1;
-        let (ph, pw) = (self.h + top + bottom, self.w + left + right);
-        if sh == 0 || sw == 0 || ph < span_h || pw < span_w {
-            return None;
-        }
-        Some([(ph - span_h) / sh + 1, (pw - span_w) / sw + 1])
-    }
-
-    fn taps(&self) -> usize {
-        self.kernel[0] * self.kernel[1]
-    }
-
-    /// For tap column `kx`: the output columns `lo..hi` whose input column is inside the map, and
-    /// the input column of output column `lo` (`ix = ox·sw + kx·dw − left`).
-    #[inline(always)]
-    fn columns(&self, kx: usize, wo: usize) -> (usize, usize, usize) {
-        let (sw, offset) = (self.stride[1], kx * self.dilation[1]);
-        let left = self.padding[1];
-        // Smallest ox with ox·sw + offset ≥ left; one past the largest with ix ≤ w − 1.
-        let lo = left.saturating_sub(offset).div_ceil(sw);
-        let hi = if self.w + left > offset { ((self.w + left - offset - 1) / sw + 1).min(wo) } else { 0 };
-        if lo >= hi {
-            return (0, 0, 0);
-        }
-        (lo, hi, lo * sw + offset - left)
-    }
-
-    /// The input row of output row `oy` and tap row `ky`, if inside the map.
-    #[inline(always)]
-    fn row(&self, oy: usize, ky: usize) -> Option<usize> {
-        (oy * self.stride[0] + ky * self.dilation[0]).checked_sub(self.padding[0]).filter(|&iy| iy < self.h)
-    }
-}
 
 /// `out[lo..hi] += w · input[ix..]` with stride `sw` through the input.
 #[inline(always)]
@@ -81,7 +26,7 @@ fn axpy_row(out: &mut [f32], input: &[f32], w: f32, sw: usize) {
 
 /// The forward pass on one (sample, channel) plane.
 struct ForwardPlane<'a> {
-    d: Depthwise,
+    d: ConvGeometry,
     wo: usize,
     weight: &'a [f32],
     bias: &'a [f32],
@@ -109,7 +54,7 @@ impl SlabKernel<()> for ForwardPlane<'_> {
 }
 
 /// `y = depthwise(x, weight) + bias`; `weight` is `[c, kh·kw]`, `bias` `[c]`, `y` `[n, c, ho, wo]`.
-pub(crate) fn forward(d: Depthwise, x: &[f32], weight: &[f32], bias: &[f32], y: &mut [f32]) {
+pub(crate) fn forward(d: ConvGeometry, x: &[f32], weight: &[f32], bias: &[f32], y: &mut [f32]) {
     let Some([ho, wo]) = d.output() else { return };
     debug_assert!(x.len() == d.n * d.c * d.h * d.w && y.len() == d.n * d.c * ho * wo);
     let mut unit = vec![(); d.n * d.c];
@@ -118,7 +63,7 @@ pub(crate) fn forward(d: Depthwise, x: &[f32], weight: &[f32], bias: &[f32], y: 
 
 /// The input gradient on one plane: every output pixel's gradient scattered back along its taps.
 struct InputGradPlane<'a> {
-    d: Depthwise,
+    d: ConvGeometry,
     wo: usize,
     weight: &'a [f32],
 }
@@ -155,7 +100,7 @@ impl SlabKernel<()> for InputGradPlane<'_> {
 
 /// The weight and bias gradients' share of one plane: `taps + 1` sums (`Σ g·x` per tap, `Σ g`).
 struct WeightGradPlane<'a> {
-    d: Depthwise,
+    d: ConvGeometry,
     wo: usize,
     g: &'a [f32],
 }
@@ -198,7 +143,7 @@ impl SlabKernel<()> for WeightGradPlane<'_> {
 
 /// The gradients of [`forward`] for the output gradient `g`: `(dx, dweight, dbias)` with
 /// `dweight` `[c, kh·kw]`, summed over samples in order (independent of the thread count).
-pub(crate) fn backward(d: Depthwise, x: &[f32], weight: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+pub(crate) fn backward(d: ConvGeometry, x: &[f32], weight: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let taps = d.taps();
     let Some([ho, wo]) = d.output() else { return (vec![0.0; x.len()], vec![0.0; d.c * taps], vec![0.0; d.c]) };
     let (c, planes) = (d.c, d.n * d.c);
@@ -227,7 +172,7 @@ mod tests {
     use super::*;
 
     /// The conv by its definition, in f64.
-    fn reference(d: Depthwise, x: &[f64], weight: &[f64], bias: &[f64]) -> Vec<f64> {
+    fn reference(d: ConvGeometry, x: &[f64], weight: &[f64], bias: &[f64]) -> Vec<f64> {
         let [ho, wo] = d.output().unwrap_or([0, 0]);
         let [kh, kw] = d.kernel;
         let mut y = vec![0.0; d.n * d.c * ho * wo];
@@ -255,8 +200,8 @@ mod tests {
 
     /// EfficientNet-B0's geometries (3×3 and 5×5, stride 1 and 2 with TF-same asymmetric
     /// padding), a dilated one, and one too small for the kernel on one side.
-    fn cases() -> Vec<Depthwise> {
-        let dw = |n, c, h, w, k, s, padding| Depthwise {
+    fn cases() -> Vec<ConvGeometry> {
+        let dw = |n, c, h, w, k, s, padding| ConvGeometry {
             n,
             c,
             h,
@@ -274,7 +219,7 @@ mod tests {
             dw(2, 2, 3, 3, 5, 1, [2, 2, 2, 2]),
             dw(1, 40, 24, 24, 5, 2, [1, 1, 2, 2]),
         ];
-        v.push(Depthwise { dilation: [2, 2], ..dw(1, 2, 9, 10, 3, 1, [2, 2, 2, 2]) });
+        v.push(ConvGeometry { dilation: [2, 2], ..dw(1, 2, 9, 10, 3, 1, [2, 2, 2, 2]) });
         v
     }
 

@@ -1,7 +1,8 @@
 //! The fused kernels as a Burn backend extension: one trait with a flex implementation (the
-//! slice kernels of [`elementwise`], [`group_norm`] and [`depthwise`] on the tensors' data) and
-//! an autodiff implementation whose backward pass is one fused kernel too, instead of the many
-//! recorded ops a composed SiLU, Mish, GroupNorm or depthwise conv leaves for backward.
+//! slice kernels of [`elementwise`], [`group_norm`], [`depthwise`] and [`dense_conv`] on the
+//! tensors' data) and an autodiff implementation whose backward pass is one fused kernel too,
+//! instead of the many recorded ops a composed SiLU, Mish, GroupNorm or depthwise conv leaves
+//! for backward. The dense conv keeps flex's input gradient (a transposed conv on gemm).
 //!
 //! Only flex is routed here (see [`super::on_flex_f32`]); other backends keep the composed
 //! forms, which their own kernels run well.
@@ -11,12 +12,15 @@ use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
 use burn::backend::flex::{FlexTensor, Layout};
+use burn::backend::ops::{ConvOptions, FloatTensorOps};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, AutodiffBackend, Backend, Flex, backend_extension};
 use burn::tensor::{Bytes, DType, Shape};
 
 use super::Activation;
-use super::depthwise::{self, Depthwise};
+use super::conv_geometry::ConvGeometry;
+use super::dense_conv;
+use super::depthwise;
 use super::elementwise;
 use super::group_norm::{self, Groups};
 
@@ -61,7 +65,7 @@ pub(crate) trait FusedKernels: Backend {
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
-        d: Depthwise,
+        d: ConvGeometry,
     ) -> FloatTensor<Self>;
     /// The gradients `(dx, dweight, dbias)` of [`fused_depthwise`](FusedKernels::fused_depthwise)
     /// for the output gradient `grad`.
@@ -69,8 +73,28 @@ pub(crate) trait FusedKernels: Backend {
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        d: Depthwise,
+        d: ConvGeometry,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+    /// A dense (groups = 1) conv without bias of the NCHW map `x` (the geometry `g` matches its
+    /// shape) with `weight` `[C_out, C, kh, kw]`, as the patch rows of [`dense_conv`] and one
+    /// batched gemm: the output, and the patch rows `[N·H_out·W_out, C·kh·kw]` the weight
+    /// gradient reuses.
+    fn fused_conv2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        g: ConvGeometry,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>);
+    /// The weight gradient `[C_out, C, kh, kw]` of [`fused_conv2d`](FusedKernels::fused_conv2d)
+    /// from its patch `rows` and the output gradient `grad` `[N, C_out, H_out, W_out]`, as
+    /// matrix products ([`dense_conv`]).
+    fn fused_conv2d_weight_grad(rows: FloatTensor<Self>, grad: FloatTensor<Self>, g: ConvGeometry)
+    -> FloatTensor<Self>;
+}
+
+/// Burn's options for the dense conv of geometry `g`.
+fn dense_options(g: ConvGeometry) -> ConvOptions<2> {
+    let [top, left, bottom, right] = g.padding;
+    ConvOptions { stride: g.stride, padding: [(top, bottom), (left, right)], dilation: g.dilation, groups: 1 }
 }
 
 /// A contiguous copy of `t` unless it already is contiguous from offset 0.
@@ -196,7 +220,7 @@ impl FusedKernels for Flex {
         (dx, tensor(dgamma, channels.clone()), tensor(dbeta, channels))
     }
 
-    fn fused_depthwise(x: FlexTensor, weight: FlexTensor, bias: FlexTensor, d: Depthwise) -> FlexTensor {
+    fn fused_depthwise(x: FlexTensor, weight: FlexTensor, bias: FlexTensor, d: ConvGeometry) -> FlexTensor {
         let (x, weight, bias) = (contiguous(x), contiguous(weight), contiguous(bias));
         let [ho, wo] = d.output().unwrap_or([0, 0]);
         let mut y = vec![0.0f32; d.n * d.c * ho * wo];
@@ -211,7 +235,7 @@ impl FusedKernels for Flex {
         tensor(y, Shape::new([d.n, d.c, ho, wo]))
     }
 
-    fn fused_depthwise_backward(x: FlexTensor, weight: FlexTensor, grad: FlexTensor, d: Depthwise) -> Three<Self> {
+    fn fused_depthwise_backward(x: FlexTensor, weight: FlexTensor, grad: FlexTensor, d: ConvGeometry) -> Three<Self> {
         let (x, weight, grad) = (contiguous(x), contiguous(weight), contiguous(grad));
         let [ho, wo] = d.output().unwrap_or([0, 0]);
         let taps = d.kernel[0] * d.kernel[1];
@@ -226,6 +250,41 @@ impl FusedKernels for Flex {
             tensor(dweight, Shape::new([d.c, 1, d.kernel[0], d.kernel[1]])),
             tensor(dbias, Shape::new([d.c])),
         )
+    }
+
+    fn fused_conv2d(x: FlexTensor, weight: FlexTensor, g: ConvGeometry) -> (FlexTensor, FlexTensor) {
+        let x = contiguous(x);
+        let [ho, wo] = g.output().unwrap_or([0, 0]);
+        let o = weight.layout().shape().as_slice().first().copied().unwrap_or(0);
+        let (n, p, k) = (g.n, ho * wo, g.c * g.taps());
+        let mut rows = vec![0.0f32; n * p * k];
+        dense_conv::im2row(g, &x.storage::<f32>()[..n * g.c * g.h * g.w], &mut rows);
+        // yₙ = W [O, K] · rowsₙᵀ [K, P]: one batched gemm whose [N, O, P] result is the NCHW map.
+        let weight = Self::float_reshape(weight, Shape::new([1, o, k]));
+        let rows = tensor(rows, Shape::new([n, p, k]));
+        let y = Self::float_matmul(weight, Self::float_swap_dims(rows.clone(), 1, 2));
+        (Self::float_reshape(y, Shape::new([n, o, ho, wo])), rows)
+    }
+
+    fn fused_conv2d_weight_grad(rows: FlexTensor, grad: FlexTensor, g: ConvGeometry) -> FlexTensor {
+        let grad = contiguous(grad);
+        let [ho, wo] = g.output().unwrap_or([0, 0]);
+        let o = grad.layout().shape().as_slice().get(1).copied().unwrap_or(0);
+        let (n, p, k) = (g.n, ho * wo, g.c * g.taps());
+        let weight_shape = Shape::new([o, g.c, g.kernel[0], g.kernel[1]]);
+        if k <= p {
+            // Per sample [O, P]·[P, K] (one batched gemm), then the N products summed.
+            let grad = Self::float_reshape(grad, Shape::new([n, o, p]));
+            let products = contiguous(Self::float_matmul(grad, Self::float_reshape(rows, Shape::new([n, p, k]))));
+            tensor(dense_conv::sum_over_batch(&products.storage::<f32>()[..n * o * k], o * k), weight_shape)
+        } else {
+            let major = dense_conv::channels_major(&grad.storage::<f32>()[..n * o * p], n, o, p);
+            let product = Self::float_matmul(
+                tensor(major, Shape::new([o, n * p])),
+                Self::float_reshape(rows, Shape::new([n * p, k])),
+            );
+            Self::float_reshape(product, weight_shape)
+        }
     }
 }
 
@@ -273,7 +332,7 @@ impl<B: Backend + FusedKernels> Backward<B, 3> for FusedGroupNormBackward {
 struct FusedDepthwiseBackward;
 
 impl<B: Backend + FusedKernels> Backward<B, 3> for FusedDepthwiseBackward {
-    type State = (FloatTensor<B>, FloatTensor<B>, Depthwise);
+    type State = (FloatTensor<B>, FloatTensor<B>, ConvGeometry);
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
         let (x, weight, d) = ops.state;
@@ -284,6 +343,28 @@ impl<B: Backend + FusedKernels> Backward<B, 3> for FusedDepthwiseBackward {
             if let Some(node) = parent {
                 grads.register::<B>(node.id, g);
             }
+        }
+    }
+}
+
+/// The dense conv's backward step: the input, the weights, the forward's patch rows and the
+/// geometry. The input gradient is Burn's (flex runs it as a transposed conv on gemm), the
+/// weight gradient [`dense_conv`]'s.
+#[derive(Debug)]
+struct FusedConv2dBackward;
+
+impl<B: Backend + FusedKernels> Backward<B, 2> for FusedConv2dBackward {
+    type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, ConvGeometry);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (x, weight, rows, g) = ops.state;
+        let grad = grads.consume::<B>(&ops.node);
+        let [px, pweight] = ops.parents;
+        if let Some(node) = px {
+            grads.register::<B>(node.id, B::conv2d_x_backward(x, weight, grad.clone(), dense_options(g)));
+        }
+        if let Some(node) = pweight {
+            grads.register::<B>(node.id, B::fused_conv2d_weight_grad(rows, grad, g));
         }
     }
 }
@@ -361,7 +442,7 @@ impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
-        d: Depthwise,
+        d: ConvGeometry,
     ) -> FloatTensor<Self> {
         let prep = FusedDepthwiseBackward.prepare::<C>([x.node(), weight.node(), bias.node()]).compute_bound();
         let (x, weight, bias) = (x.into_primitive(), weight.into_primitive(), bias.into_primitive());
@@ -378,10 +459,39 @@ impl<B: Backend + FusedKernels, C: CheckpointStrategy> FusedKernels for Autodiff
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        d: Depthwise,
+        d: ConvGeometry,
     ) -> Three<Self> {
         let (dx, dweight, dbias) =
             B::fused_depthwise_backward(x.into_primitive(), weight.into_primitive(), grad.into_primitive(), d);
         (Self::from_inner(dx), Self::from_inner(dweight), Self::from_inner(dbias))
+    }
+
+    fn fused_conv2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        g: ConvGeometry,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        // The patch rows are kept for the weight gradient rather than unrolled again: one pass
+        // over the largest buffer of the op saved, for its memory until the backward pass.
+        let prep = FusedConv2dBackward.prepare::<C>([x.node(), weight.node()]).compute_bound();
+        let (x, weight) = (x.into_primitive(), weight.into_primitive());
+        match prep.stateful() {
+            OpsKind::Tracked(prep) => {
+                let (y, rows) = B::fused_conv2d(x.clone(), weight.clone(), g);
+                (prep.finish((x, weight, rows.clone(), g), y), Self::from_inner(rows))
+            }
+            OpsKind::UnTracked(prep) => {
+                let (y, rows) = B::fused_conv2d(x, weight, g);
+                (prep.finish(y), Self::from_inner(rows))
+            }
+        }
+    }
+
+    fn fused_conv2d_weight_grad(
+        rows: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        g: ConvGeometry,
+    ) -> FloatTensor<Self> {
+        Self::from_inner(B::fused_conv2d_weight_grad(rows.into_primitive(), grad.into_primitive(), g))
     }
 }

@@ -14,6 +14,8 @@
 //! Measured (docs/trainer.md, docs/agent.md): the `small` training step 403 → 336 ms, the
 //! `reference` control tick's median 179 → 158 ms; the encoder alone does not change.
 
+mod conv_geometry;
+mod dense_conv;
 mod depthwise;
 mod elementwise;
 mod extension;
@@ -115,8 +117,16 @@ fn fused_group_norm_any<const D: usize>(
 pub(crate) fn fused_depthwise(conv: &Conv2d, x: &Tensor<4>, padding: [usize; 4]) -> Option<Tensor<4>> {
     let [n, c, h, w] = x.dims();
     let [kh, kw] = conv.kernel_size;
-    let d =
-        depthwise::Depthwise { n, c, h, w, kernel: [kh, kw], stride: conv.stride, dilation: conv.dilation, padding };
+    let d = conv_geometry::ConvGeometry {
+        n,
+        c,
+        h,
+        w,
+        kernel: [kh, kw],
+        stride: conv.stride,
+        dilation: conv.dilation,
+        padding,
+    };
     if !on_flex_f32(x) || conv.groups != c || conv.weight.dims() != [c, 1, kh, kw] || d.output().is_none() {
         return None;
     }
@@ -131,6 +141,32 @@ pub(crate) fn fused_depthwise(conv: &Conv2d, x: &Tensor<4>, padding: [usize; 4])
         bias.into_dispatch(),
         d,
     );
+    Some(Tensor::from_dispatch(y))
+}
+
+/// A dense conv (`groups == 1`, no bias) with explicit `padding` `[top, left, bottom, right]`:
+/// forward and weight gradient as patch rows and matrix products ([`dense_conv`]), flex's input
+/// gradient; `None` where it does not apply (kernels off, not flex f32, grouped, with a
+/// bias, or a kernel larger than the padded map).
+pub(crate) fn fused_conv2d(conv: &Conv2d, x: &Tensor<4>, padding: [usize; 4]) -> Option<Tensor<4>> {
+    let [n, c, h, w] = x.dims();
+    let [kh, kw] = conv.kernel_size;
+    let g = conv_geometry::ConvGeometry {
+        n,
+        c,
+        h,
+        w,
+        kernel: [kh, kw],
+        stride: conv.stride,
+        dilation: conv.dilation,
+        padding,
+    };
+    let [c_out, ..] = conv.weight.dims();
+    if !on_flex_f32(x) || conv.groups != 1 || conv.bias.is_some() || conv.weight.dims() != [c_out, c, kh, kw] {
+        return None;
+    }
+    g.output()?;
+    let (y, _rows) = Dispatch::fused_conv2d(x.clone().into_dispatch(), conv.weight.val().into_dispatch(), g);
     Some(Tensor::from_dispatch(y))
 }
 

@@ -227,3 +227,53 @@ fn fused_depthwise_equals_burns_grouped_conv_with_gradients() {
         }
     }
 }
+
+#[test]
+fn fused_dense_conv_equals_burns_conv_with_gradients() {
+    use burn::nn::PaddingConfig2d;
+    use burn::nn::conv::Conv2dConfig;
+
+    let device = Device::flex().autodiff();
+    // The small CNN's 3×3 stride-2 convs on both sides of the K ≤ P rule (K = 27 against P = 64;
+    // K = 144 against P = 9), a stride-1 one, an asymmetric padding, and an input that needs no
+    // gradient (the images).
+    let cases = [
+        (3, 16, 16, 3, 2, (1, 1, 1, 1), true),
+        (16, 8, 6, 3, 2, (1, 1, 1, 1), true),
+        (4, 6, 7, 3, 1, (1, 1, 1, 1), true),
+        (5, 7, 9, 5, 2, (1, 1, 2, 2), true),
+        (6, 16, 12, 3, 2, (1, 1, 1, 1), false),
+    ];
+    for (c_in, c_out, side, k, stride, padding, input_grad) in cases {
+        let conv = Conv2dConfig::new([c_in, c_out], [k, k])
+            .with_stride([stride, stride])
+            .with_bias(false)
+            .with_padding(PaddingConfig2d::Explicit(padding.0, padding.1, padding.2, padding.3))
+            .init(&device);
+        let x = Tensor::<4>::random([3, c_in, side, side + 1], Distribution::Normal(0.0, 1.0), &device);
+        let x = if input_grad { x.require_grad() } else { x };
+        let fused = super::fused_conv2d(&conv, &x, [padding.0, padding.1, padding.2, padding.3])
+            .expect("the fused path applies on flex");
+        let composed = conv.forward(x.clone());
+        assert_eq!(fused.dims(), composed.dims());
+        let w = Tensor::<4>::random(fused.dims(), Distribution::Normal(0.0, 1.0), &device);
+        let grads_of = |y: Tensor<4>| {
+            let grads = (y.clone() * w.clone()).sum().backward();
+            let v = |t: Option<Tensor<4>>| t.map(|t| t.try_to_vec_as::<f32>().unwrap()).unwrap_or_default();
+            [y.try_to_vec_as::<f32>().unwrap(), v(x.grad(&grads)), v(conv.weight.val().grad(&grads))]
+        };
+        let (f, c) = (grads_of(fused), grads_of(composed));
+        let what = format!("{c_in}->{c_out} k={k} s={stride}");
+        assert_close(&format!("{what} value"), &c[0], &f[0], 1e-5);
+        assert_eq!(f[1].is_empty(), !input_grad, "{what}: input gradient only where asked for");
+        if input_grad {
+            assert_close(&format!("{what} dx"), &c[1], &f[1], 1e-4);
+        }
+        assert_close(&format!("{what} dweight"), &c[2], &f[2], 2e-4);
+    }
+    // Grouped convs and convs with a bias are not its job.
+    let grouped = Conv2dConfig::new([4, 4], [3, 3]).with_groups(2).with_bias(false).init(&device);
+    assert!(super::fused_conv2d(&grouped, &Tensor::zeros([1, 4, 5, 5], &device), [0; 4]).is_none());
+    let biased = Conv2dConfig::new([4, 4], [3, 3]).init(&device);
+    assert!(super::fused_conv2d(&biased, &Tensor::zeros([1, 4, 5, 5], &device), [0; 4]).is_none());
+}
