@@ -20,7 +20,8 @@ use super::conv_geometry::ConvGeometry;
 use super::simd::{SlabKernel, for_each_slab};
 
 /// One sample's patch rows: `rows[(oy·wo + ox)·K + (ch·kh + ky)·kw + kx] = x[ch, iy, ix]`, zero
-/// where the tap falls in the padding.
+/// where the tap falls in the padding. (The slab is zeroed here although the allocator's pages
+/// are zero already: leaving it out was measured no faster, 4 interleaved blocks.)
 struct Im2RowSample {
     g: ConvGeometry,
     wo: usize,
@@ -56,13 +57,15 @@ impl SlabKernel<()> for Im2RowSample {
 }
 
 /// The patch rows of every sample, `[n, ho·wo, c·kh·kw]` (that is, `[n·ho·wo, c·kh·kw]`), for the
-/// NCHW input `x`; `rows` must hold `n·ho·wo·c·kh·kw` values.
-pub(crate) fn im2row(g: ConvGeometry, x: &[f32], rows: &mut [f32]) {
-    let Some([ho, wo]) = g.output() else { return };
-    debug_assert!(x.len() == g.n * g.c * g.h * g.w && rows.len() == g.n * ho * wo * g.c * g.taps());
-    let mut unit = vec![(); g.n];
+/// NCHW input `x` (`n·c·h·w` values); empty if the kernel does not fit the padded map.
+pub(crate) fn im2row(g: ConvGeometry, x: &[f32]) -> Vec<f32> {
+    let Some([ho, wo]) = g.output() else { return Vec::new() };
+    debug_assert_eq!(x.len(), g.n * g.c * g.h * g.w);
     let per_sample = ho * wo * g.c * g.taps();
-    for_each_slab(&Im2RowSample { g, wo }, (x, g.c * g.h * g.w), (rows, per_sample), (&mut unit, 1));
+    let mut rows = vec![0.0f32; g.n * per_sample];
+    let mut unit = vec![(); g.n];
+    for_each_slab(&Im2RowSample { g, wo }, (x, g.c * g.h * g.w), (&mut rows, per_sample), (&mut unit, 1));
+    rows
 }
 
 /// `Σₙ products[n]` for `products` of `n` consecutive blocks of `len` values, summed in sample
@@ -160,8 +163,8 @@ mod tests {
             let (o, p, k) = (3, ho * wo, g.c * g.taps());
             let x = values(g.n * g.c * g.h * g.w, 11);
             let grad = values(g.n * o * p, 12);
-            let mut rows = vec![f32::NAN; g.n * p * k];
-            im2row(g, &x, &mut rows);
+            let rows = im2row(g, &x);
+            assert_eq!(rows.len(), g.n * p * k);
             // Per sample [O, P]·[P, K], summed over the batch.
             let mut products = vec![0.0f32; g.n * o * k];
             for n in 0..g.n {
@@ -199,8 +202,7 @@ mod tests {
             dilation: [1, 1],
             padding: [1, 1, 1, 1],
         };
-        let mut rows = vec![f32::NAN; 4 * 9];
-        im2row(g, &[1.0, 2.0, 3.0, 4.0], &mut rows);
+        let rows = im2row(g, &[1.0, 2.0, 3.0, 4.0]);
         // Output pixel (0, 0): the 3×3 window centred on input (0, 0).
         assert_eq!(&rows[..9], &[0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 0.0, 3.0, 4.0]);
         // Output pixel (1, 1): centred on input (1, 1).

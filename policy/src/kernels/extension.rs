@@ -257,8 +257,7 @@ impl FusedKernels for Flex {
         let [ho, wo] = g.output().unwrap_or([0, 0]);
         let o = weight.layout().shape().as_slice().first().copied().unwrap_or(0);
         let (n, p, k) = (g.n, ho * wo, g.c * g.taps());
-        let mut rows = vec![0.0f32; n * p * k];
-        dense_conv::im2row(g, &x.storage::<f32>()[..n * g.c * g.h * g.w], &mut rows);
+        let rows = dense_conv::im2row(g, &x.storage::<f32>()[..n * g.c * g.h * g.w]);
         // yₙ = W [O, K] · rowsₙᵀ [K, P]: one batched gemm whose [N, O, P] result is the NCHW map.
         let weight = Self::float_reshape(weight, Shape::new([1, o, k]));
         let rows = tensor(rows, Shape::new([n, p, k]));

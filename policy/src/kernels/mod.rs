@@ -2,17 +2,20 @@
 //! the UNet), GroupNorm followed by its activation (channels-first in the encoders,
 //! channels-last in the UNet) and the depthwise convs, each as one vectorised kernel forward and
 //! one backward, where Burn's composed forms take four to twenty passes (burn-flex calls libm's
-//! `expf` per element, and every op is its own pass over memory, recorded for backward).
+//! `expf` per element, and every op is its own pass over memory, recorded for backward); and
+//! the small CNN's dense convs, whose weight gradient Burn computes as a slow direct conv, as
+//! patch rows and gemm ([`dense_conv`]).
 //!
 //! Each function here is the one way the model computes its op on flex f32: the fused kernel
 //! ([`extension`], a Burn backend extension with its own backward); elsewhere (libtorch, CUDA)
 //! or when switched off with [`set_fused_kernels`], the composed Burn form (the activations'
 //! here, the others' in the callers). Both compute the same function, the kernel within a few
-//! ulp (`elementwise`'s, `group_norm`'s and `depthwise`'s tests pin them against f64 and
+//! ulp (`elementwise`'s, `group_norm`'s, `depthwise`'s and `dense_conv`'s tests pin them against f64 and
 //! `tests` against the composed forms, values and gradients).
 //!
-//! Measured (docs/trainer.md, docs/agent.md): the `small` training step 403 → 336 ms, the
-//! `reference` control tick's median 179 → 158 ms; the encoder alone does not change.
+//! Measured (docs/trainer.md, docs/agent.md): the `small` training step 403 → 336 ms with the
+//! element-wise, GroupNorm and depthwise kernels, then 373 → 287 ms (median of 7 interleaved
+//! blocks) with the dense conv; the `reference` control tick's median 179 → 158 ms.
 
 mod conv_geometry;
 mod dense_conv;
