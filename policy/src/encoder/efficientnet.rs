@@ -11,7 +11,7 @@ use burn::nn::{Dropout, DropoutConfig, GroupNorm, GroupNormConfig, PaddingConfig
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Distribution, Tensor};
 
-use super::ops::{conv1x1, depthwise, global_mean, group_norm_then, pointwise_pooled};
+use super::ops::{conv1x1, dense_conv, depthwise, global_mean, group_norm_then, pointwise_pooled};
 use crate::dropout::dropout;
 use crate::kernels::{Activation, swish};
 
@@ -240,7 +240,7 @@ impl EfficientNet {
     /// - input: `[N, in_channels, H, W]`
     /// - output: `[N, 1280, H', W']`, five halvings `n → ⌊n/2⌋` (3×3 for 96×96)
     pub fn forward_features(&self, input: Tensor<4>) -> Tensor<4> {
-        let mut x = group_norm_then(&self.bn0, self.conv_stem.forward(input), Activation::Swish);
+        let mut x = group_norm_then(&self.bn0, dense_conv(&self.conv_stem, input), Activation::Swish);
         for block in &self.blocks {
             x = block.forward(x);
         }
