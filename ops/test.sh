@@ -6,10 +6,16 @@ cd "$(dirname "$0")/.."
 
 # Python is only the independent reader/writer that proves our files interoperate.
 # eclipse-zenoh, rosbags, xxhash and pillow make the emulated ROS 2 robot (tests-py/ros2_robot.py).
+# gymnasium: the environment-protocol tests serve a Gymnasium environment with the repository's
+# own Python package (clients/python/), which is installed from the repo path last, as users do.
 python3 -m pip install --quiet --disable-pip-version-check \
   "mcap==1.6.0" "mcap-ros2-support==0.6.0" "numpy==2.4.6" "safetensors==0.8.0" \
-  "eclipse-zenoh==1.10.2" "rosbags==0.11.9" "xxhash==4.1.0" "pillow==13.0.0" 2>&1 | tail -n 3 || {
-  echo "pip install failed: the MCAP/ROS 2, safetensors and rmw_zenoh interop tests need mcap, mcap-ros2-support, numpy, safetensors, eclipse-zenoh, rosbags, xxhash and pillow" >&2
+  "eclipse-zenoh==1.10.2" "rosbags==0.11.9" "xxhash==4.1.0" "pillow==13.0.0" "gymnasium==1.4.0" 2>&1 | tail -n 3 || {
+  echo "pip install failed: the MCAP/ROS 2, safetensors, rmw_zenoh and environment-protocol interop tests need mcap, mcap-ros2-support, numpy, safetensors, eclipse-zenoh, rosbags, xxhash, pillow and gymnasium" >&2
+  exit 1
+}
+python3 -m pip install --quiet --disable-pip-version-check --no-deps ./clients/python 2>&1 | tail -n 3 || {
+  echo "pip install ./clients/python failed: the navifleet-env package does not install" >&2
   exit 1
 }
 export NAVIFLEET_REQUIRE_PY=1

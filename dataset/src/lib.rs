@@ -24,6 +24,7 @@
 //! index.rs            DatasetIndex: samples and goal frames over episodes, no images
 //! cache.rs            byte-budgeted LRU of decoded frames
 //! wire.rs             (feature `wire`) Sample::into_wire: the data plane's wire layout
+//! env_image.rs        (feature `wire`) decode_env_image: environment-protocol images → RGB8
 //! dataset.rs          Dataset: len(), get(index, epoch), fork() per thread
 //! import/             outside data in: GNM folders (gnm.rs, pickle.rs, numpy.rs), ROS 2 bags
 //!                     (rosbag/, resample.rs)
@@ -42,6 +43,8 @@
 pub mod actions;
 mod cache;
 mod dataset;
+#[cfg(feature = "wire")]
+pub mod env_image;
 mod error;
 mod files;
 mod fsutil;

@@ -24,6 +24,7 @@ use crate::simenv::SimEnvConfig;
 use crate::slots::Backoff;
 use crate::spool::SpoolConfig;
 use crate::upload::UploadConfig;
+use crate::zenohenv::ZenohEnvConfig;
 
 /// Longest robot id: `<robot>-<unix ms>-<n>` episode ids must stay within 64 characters.
 pub const MAX_ROBOT_ID_LEN: usize = 40;
@@ -272,6 +273,20 @@ pub enum EnvironmentKind {
     /// A ROS 2 robot over rmw_zenoh (`[environment.ros2]`). Other robots link the library and
     /// pass their own `Environment` to `agent::run`.
     Ros2,
+    /// An outside simulator serving the environment protocol on the deployment's Zenoh network
+    /// (`[environment.zenoh]`; `python -m navifleet_env` serves any Gymnasium environment).
+    Zenoh,
+}
+
+impl EnvironmentKind {
+    /// The name in configs and `--environment`.
+    pub fn name(self) -> &'static str {
+        match self {
+            EnvironmentKind::Sim => "sim",
+            EnvironmentKind::Ros2 => "ros2",
+            EnvironmentKind::Zenoh => "zenoh",
+        }
+    }
 }
 
 /// `[environment]`.
@@ -284,6 +299,8 @@ pub struct EnvironmentConfig {
     pub sim: SimEnvConfig,
     /// The ROS 2 robot.
     pub ros2: Ros2EnvConfig,
+    /// The outside simulator.
+    pub zenoh: ZenohEnvConfig,
 }
 
 impl AgentConfig {
@@ -470,6 +487,7 @@ impl AgentConfig {
         match self.environment.kind {
             EnvironmentKind::Sim => self.environment.sim.validate(),
             EnvironmentKind::Ros2 => self.environment.ros2.validate(),
+            EnvironmentKind::Zenoh => self.environment.zenoh.validate(),
         }
     }
 }

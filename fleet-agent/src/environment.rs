@@ -80,6 +80,9 @@ pub enum Termination {
     Stuck,
     /// The mission was cancelled (operator, mission system).
     Cancelled,
+    /// The environment ended the episode as failed for its own reason (an outside simulator's
+    /// `terminated` without success).
+    Failed,
 }
 
 impl Termination {
@@ -90,6 +93,7 @@ impl Termination {
             Termination::Timeout => "timeout",
             Termination::Stuck => "stuck",
             Termination::Cancelled => "cancelled",
+            Termination::Failed => "failed",
         }
     }
 }
@@ -197,6 +201,16 @@ pub trait Environment: Send {
 
     /// Executes `command` for one control period and reports what was actually done.
     fn apply(&mut self, command: VelocityCommand) -> Result<Applied>;
+
+    /// Executes one tick's decision: `command`, and the followed waypoint (metres, robot frame)
+    /// it was computed from, `None` when the robot is to stop (no inference this tick, an
+    /// overrun, a rejected checkpoint). The control loop calls this; the default executes
+    /// `command` with [`apply`](Self::apply). An environment whose robot tracks waypoints with
+    /// its own controller (an outside simulator with `action = "waypoint"`) overrides it.
+    fn apply_decision(&mut self, command: VelocityCommand, waypoint: Option<[f64; 2]>) -> Result<Applied> {
+        let _ = waypoint;
+        self.apply(command)
+    }
 
     /// Ends the running episode (stopping the robot) and reports its outcome.
     fn end(&mut self, reason: &EndReason) -> Result<EpisodeOutcome>;

@@ -12,6 +12,8 @@
 //! | [`config`] | `agent.toml`: every setting, defaults, validation |
 //! | [`environment`] | the adapter trait a robot (or simulator) implements |
 //! | [`simenv`] | the built-in simulator as an environment, with the simulated operator |
+//! | [`ros2env`] | a ROS 2 robot over rmw_zenoh's wire format |
+//! | [`zenohenv`] | an outside simulator over the environment protocol (`clients/python/` serves Gymnasium ones) |
 //! | [`control`] | the control loop thread and one tick's decision (budget, limits, health) |
 //! | [`pilot`] | a loaded checkpoint that drives (`PolicyPilot` on `TopoNavigator`), the probe |
 //! | [`slots`] | the A/B model slots as a sans-I/O state machine (swap rules, rejection, retries) |
@@ -27,7 +29,8 @@
 //!
 //! # Use
 //!
-//! The binary (`navifleet-agent run --config agent.toml`) drives the built-in simulator. A real
+//! The binary (`navifleet-agent run --config agent.toml`) drives the built-in simulator, a ROS 2
+//! robot (`kind = "ros2"`) or an outside simulator (`kind = "zenoh"`). Any other
 //! robot links this library, implements [`environment::Environment`] for its stack and calls
 //! [`agent::run`] with it; everything else (slots, health, recording, upload) is the same.
 
@@ -48,5 +51,6 @@ pub mod slots;
 pub mod spool;
 pub mod status;
 pub mod upload;
+pub mod zenohenv;
 
 pub use error::{AgentError, Result};

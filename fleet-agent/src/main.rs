@@ -2,7 +2,7 @@
 //!
 //! | command | does |
 //! |---|---|
-//! | `run` | drives the robot (the built-in simulator) with the rollout controller's checkpoint, records and uploads episodes, until SIGINT/SIGTERM or `--episodes N` |
+//! | `run` | drives the robot (the built-in simulator, a ROS 2 robot or an outside simulator) with the rollout controller's checkpoint, records and uploads episodes, until SIGINT/SIGTERM or `--episodes N` |
 //! | `config` | prints the effective configuration (defaults < `--config` file < flags / env) and exits |
 //! | `topomap record` | saves a route's topological map (`0.png … N.png`) from a ROS 2 robot's camera while it is driven |
 //!
@@ -27,6 +27,7 @@ use navifleet_agent::ros2env::record::RecordSettings;
 use navifleet_agent::simenv::SimEnvironment;
 use navifleet_agent::spool::Spool;
 use navifleet_agent::upload::Uploader;
+use navifleet_agent::zenohenv::ZenohEnvironment;
 use navifleet_protocol::{NetworkArgs, Role};
 use tracing_subscriber::EnvFilter;
 
@@ -122,9 +123,12 @@ struct AgentArgs {
     /// Simulate the HG-DAgger operator (`environment.sim.operator.enabled`).
     #[arg(long, env = "NAVIFLEET_AGENT_OPERATOR")]
     operator: Option<bool>,
-    /// The environment (`environment.kind`): `sim` or `ros2`.
+    /// The environment (`environment.kind`): `sim`, `ros2` or `zenoh`.
     #[arg(long, env = "NAVIFLEET_AGENT_ENVIRONMENT")]
     environment: Option<String>,
+    /// The environment server's id for `--environment zenoh` (`environment.zenoh.env`).
+    #[arg(long, env = "NAVIFLEET_AGENT_ENV_ID")]
+    env_id: Option<String>,
     /// The robot's rmw_zenoh router (`environment.ros2.router`).
     #[arg(long, env = "NAVIFLEET_AGENT_ROS_ROUTER")]
     ros_router: Option<String>,
@@ -197,8 +201,12 @@ fn resolve(args: &AgentArgs) -> Result<AgentConfig> {
         cfg.environment.kind = match e.as_str() {
             "sim" => EnvironmentKind::Sim,
             "ros2" => EnvironmentKind::Ros2,
-            other => anyhow::bail!("--environment {other:?}: expected sim or ros2"),
+            "zenoh" => EnvironmentKind::Zenoh,
+            other => anyhow::bail!("--environment {other:?}: expected sim, ros2 or zenoh"),
         };
+    }
+    if let Some(id) = &args.env_id {
+        cfg.environment.zenoh.env = id.clone();
     }
     let ros = &mut cfg.environment.ros2;
     if let Some(r) = &args.ros_router {
@@ -277,12 +285,15 @@ fn run_agent(args: &AgentArgs) -> Result<String> {
     cfg.trusted_keys().context("loading the trusted trainer keys")?;
     let keys = args.net.keys()?;
     let robot = cfg.robot_id()?;
-    let environment: Box<dyn Environment> = match cfg.environment.kind {
-        EnvironmentKind::Sim => Box::new(SimEnvironment::new(&cfg.environment.sim, cfg.control.rate_hz)?),
-        EnvironmentKind::Ros2 => Box::new(
+    // An outside simulator is reached over the deployment's session, so it is set up once the
+    // session is open.
+    let local: Option<Box<dyn Environment>> = match cfg.environment.kind {
+        EnvironmentKind::Sim => Some(Box::new(SimEnvironment::new(&cfg.environment.sim, cfg.control.rate_hz)?)),
+        EnvironmentKind::Ros2 => Some(Box::new(
             Ros2Environment::new(&cfg.environment.ros2, cfg.control.rate_hz)
                 .context("joining the robot's ROS 2 graph")?,
-        ),
+        )),
+        EnvironmentKind::Zenoh => None,
     };
     let spool = if cfg.recording.enabled {
         Some(Spool::open(&cfg.spool.dir, cfg.spool_config()).context("opening the episode spool")?)
@@ -294,6 +305,18 @@ fn run_agent(args: &AgentArgs) -> Result<String> {
     let grace = Duration::from_millis(cfg.agent.shutdown_upload_grace_ms);
     runtime.block_on(async move {
         let session = navifleet_protocol::open_session(&net).await.context("opening the Zenoh session")?;
+        let environment: Box<dyn Environment> = match local {
+            Some(env) => env,
+            None => {
+                let (zcfg, s, k) = (cfg.environment.zenoh.clone(), session.clone(), keys.clone());
+                let (rate, max_v) = (cfg.control.rate_hz, cfg.control.max_v);
+                let env = tokio::task::spawn_blocking(move || ZenohEnvironment::new(&zcfg, &s, &k, rate, max_v))
+                    .await
+                    .context("setting up the environment client")?
+                    .context("connecting to the environment server")?;
+                Box::new(env)
+            }
+        };
         let uploader = match &spool {
             Some(s) => Some(
                 Uploader::start(&session, keys.clone(), robot.clone(), s.clone(), cfg.upload.clone())
@@ -453,9 +476,18 @@ mod tests {
         assert_eq!((r.router.as_str(), r.domain_id, r.namespace.as_str()), ("tcp/192.168.1.20:7447", 7, "/robot1"));
         assert_eq!(r.topomap, PathBuf::from("/maps/hall"));
         let e = resolve(&parse(&["--environment", "gazebo"])).unwrap_err();
-        assert!(one_line(&e).contains("expected sim or ros2"), "{}", one_line(&e));
+        assert!(one_line(&e).contains("expected sim, ros2 or zenoh"), "{}", one_line(&e));
         let e = resolve(&parse(&["--environment", "ros2", "--ros-namespace", "robot1"])).unwrap_err();
         assert!(one_line(&e).contains("environment.ros2.namespace"), "{}", one_line(&e));
+    }
+
+    #[test]
+    fn zenoh_flags_select_the_environment_server() {
+        let cfg = resolve(&parse(&["--environment", "zenoh", "--env-id", "habitat-2"])).unwrap();
+        assert_eq!(cfg.environment.kind, EnvironmentKind::Zenoh);
+        assert_eq!(cfg.environment.zenoh.env, "habitat-2");
+        let e = resolve(&parse(&["--environment", "zenoh", "--env-id", "a b"])).unwrap_err();
+        assert!(one_line(&e).contains("environment.zenoh.env"), "{}", one_line(&e));
     }
 
     #[test]

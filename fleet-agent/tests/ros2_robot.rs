@@ -44,21 +44,11 @@ fn keys() -> Keys {
 }
 
 fn python_ready(test: &str) -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import zenoh, rosbags, xxhash, PIL, numpy"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    let required = std::env::var("NAVIFLEET_REQUIRE_PY").is_ok_and(|v| v == "1");
-    assert!(
-        ok || !required,
-        "{test}: NAVIFLEET_REQUIRE_PY=1 but python3 with eclipse-zenoh, rosbags, xxhash, pillow, numpy is missing"
-    );
-    if !ok {
-        eprintln!(
-            "\n!!!!! {test} SKIPPED: pip install eclipse-zenoh==1.10.2 rosbags==0.11.9 xxhash pillow numpy !!!!!\n"
-        );
-    }
-    ok
+    navifleet_protocol::testkit::python_has(
+        test,
+        "zenoh, rosbags, xxhash, PIL, numpy",
+        "eclipse-zenoh==1.10.2 rosbags==0.11.9 xxhash pillow numpy",
+    )
 }
 
 fn free_port() -> u16 {

@@ -124,6 +124,12 @@ segment_id!(
     "rollout id"
 );
 
+segment_id!(
+    /// An environment server (an outside simulator serving `env/<env>/reset` and `env/<env>/act`).
+    EnvId,
+    "environment id"
+);
+
 impl ShardId {
     /// The shard id of an episode file: the first 16 bytes of its sha256, as 32 lowercase hex digits.
     pub fn from_content_hash(sha256: &[u8; 32]) -> Self {

@@ -2,7 +2,8 @@
 //!
 //! The table is a macro invocation so that [`Kind`], the [`Message`] impls and [`AnyMessage`]
 //! are generated from the same lines and cannot disagree. Codes are grouped by plane
-//! (0x01xx data, 0x02xx eval, 0x03xx checkpoints, 0x04xx fleet, 0x05xx rollout administration);
+//! (0x01xx data, 0x02xx eval, 0x03xx checkpoints, 0x04xx fleet, 0x05xx rollout administration,
+//! 0x06xx environment servers);
 //! a code is never reused once released: retire it and take a new one.
 
 use serde::Serialize;
@@ -163,6 +164,17 @@ kinds! {
     RolloutRequest = 0x0501, Control;
     /// The rollout daemon's answer (views of rollouts and the fleet).
     RolloutReply = 0x0502, Document;
+    /// Start an episode in an environment server (query payload on `env/<env>/reset`).
+    EnvReset = 0x0601, Control;
+    /// The episode started: map, goal, first observation (reply on `env/<env>/reset`; bulk: the
+    /// map's images).
+    EnvStarted = 0x0602, Bulk;
+    /// One control period's action (query payload on `env/<env>/act`).
+    EnvAct = 0x0603, Control;
+    /// The observation after an action, with done and info (reply on `env/<env>/act`).
+    EnvStep = 0x0604, Document;
+    /// An environment server's refusal of a reset or an act.
+    EnvRefusal = 0x0605, Control;
 }
 
 /// Codes of kinds whose layout changed: a reader reports them as unknown, and no kind may take

@@ -14,6 +14,7 @@
 //! | [`network`] | [`NetworkConfig`] → `zenoh::Config` ([`zenoh_config`]), [`open_session`], defaults |
 //! | [`args`] | [`NetworkArgs`]: the clap flags every binary flattens |
 //! | [`traffic`] | [`TrafficClass`] → Zenoh priority / congestion control |
+//! | [`envclient`] | the environment protocol's client: [`EnvClient`] (reset / act an outside simulator, bounded, retried) |
 //! | [`desired`] | per-robot desired state with history: [`DesiredPublisher`] (controller), [`watch_desired`] (agent) |
 //! | [`transfer`] | checkpoint transfer: [`TrainerKey`]/[`TrustedKeys`] signing, [`CheckpointStore`], [`CheckpointServer`], [`CheckpointFetcher`] |
 //! | [`error`] | [`Error`], [`Result`] |
@@ -44,6 +45,7 @@
 
 pub mod args;
 pub mod desired;
+pub mod envclient;
 pub mod envelope;
 pub mod error;
 pub mod ids;
@@ -58,9 +60,10 @@ pub mod transfer;
 
 pub use args::NetworkArgs;
 pub use desired::{DesiredPublisher, DesiredWatcher, watch_desired};
+pub use envclient::{EnvClient, EnvClientConfig, EnvError};
 pub use envelope::{HEADER_LEN, Header, MAGIC, PROTOCOL_VERSION, decode, encode, peek_header, peek_kind};
 pub use error::{Error, Result};
-pub use ids::{CheckpointId, Deployment, EpisodeId, RobotId, RolloutId, ShardId, WorkerId};
+pub use ids::{CheckpointId, Deployment, EnvId, EpisodeId, RobotId, RolloutId, ShardId, WorkerId};
 pub use keys::Keys;
 pub use kind::{AnyMessage, Kind, Message, RETIRED_CODES, SizeClass, Validate, decode_any};
 pub use messages::*;

@@ -11,6 +11,9 @@
 //! ```
 //!
 //! Panicking on a timeout is deliberate: this is test code, and the panic is the failure report.
+//!
+//! [`python_has`] is the one gate of every test whose other side is a Python package (the
+//! independent implementations that prove our files and wire formats interoperate).
 
 use std::future::IntoFuture;
 use std::time::Duration;
@@ -112,4 +115,27 @@ pub async fn loopback_pair() -> Result<(zenoh::Session, zenoh::Session)> {
     let net = Loopback::start().await?;
     let b = net.join().await?;
     Ok((net.hub, b))
+}
+
+/// True when `python3 -c "import <modules>"` works. Without them the calling test should return
+/// early: it skips loudly, unless `NAVIFLEET_REQUIRE_PY=1` (CI, `ops/test.sh`), where this panics
+/// naming `pip_packages`, so that no interop test passes there by skipping.
+pub fn python_has(test: &str, modules: &str, pip_packages: &str) -> bool {
+    let ok = std::process::Command::new("python3")
+        .args(["-c", &format!("import {modules}")])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if ok {
+        return true;
+    }
+    let required = std::env::var("NAVIFLEET_REQUIRE_PY").is_ok_and(|v| v == "1");
+    assert!(!required, "{test}: NAVIFLEET_REQUIRE_PY=1 but python3 lacks {modules} (pip install {pip_packages})");
+    // Written to the stderr handle, not with eprintln!, so the test harness does not swallow it.
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr(),
+        "\n!!!!!!!! SKIPPED {test}: python3 lacks {modules} (pip install {pip_packages}); \
+         set NAVIFLEET_REQUIRE_PY=1 to make this a failure !!!!!!!!\n"
+    );
+    false
 }

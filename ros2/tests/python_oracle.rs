@@ -17,6 +17,7 @@ use navifleet_ros2::msgs::{
 use navifleet_ros2::rmw_zenoh::liveliness::gid_of;
 use navifleet_ros2::rmw_zenoh::{Attachment, Entity, EntityKind, Qos, TopicInfo};
 use navifleet_ros2::typehash::rihs01;
+use navifleet_protocol::testkit::python_has;
 use serde_json::Value;
 
 fn script() -> PathBuf {
@@ -24,19 +25,7 @@ fn script() -> PathBuf {
 }
 
 fn python_ready(test: &str) -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import zenoh, rosbags, xxhash"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    let required = std::env::var("NAVIFLEET_REQUIRE_PY").is_ok_and(|v| v == "1");
-    assert!(
-        ok || !required,
-        "{test}: NAVIFLEET_REQUIRE_PY=1 but python3 with eclipse-zenoh, rosbags and xxhash is missing"
-    );
-    if !ok {
-        eprintln!("\n!!!!! {test} SKIPPED: pip install eclipse-zenoh==1.10.2 rosbags==0.11.9 xxhash !!!!!\n");
-    }
-    ok
+    python_has(test, "zenoh, rosbags, xxhash", "eclipse-zenoh==1.10.2 rosbags==0.11.9 xxhash")
 }
 
 fn oracle(args: &[&str], stdin: &str) -> String {

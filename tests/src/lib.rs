@@ -219,3 +219,11 @@ pub fn episode_groups(groups: usize, per_group: u32) -> Vec<PathBuf> {
     assert_eq!(dirs.len(), groups, "episode_groups is made once per process with one shape");
     dirs.clone()
 }
+
+/// The Python gate of the interop tests (one copy, in the protocol's test kit).
+pub use navifleet_protocol::testkit::python_has;
+
+/// The repository root (the folder of the workspace's Cargo.toml).
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}

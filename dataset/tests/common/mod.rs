@@ -76,28 +76,8 @@ pub fn python_ready(test: &str) -> bool {
     python_has(test, "mcap, mcap_ros2, numpy", "mcap mcap-ros2-support numpy")
 }
 
-/// True when `python3 -c "import <modules>"` works. Without them the calling test skips
-/// loudly, unless NAVIFLEET_REQUIRE_PY=1 (CI), where it fails naming `pip_packages`.
-pub fn python_has(test: &str, modules: &str, pip_packages: &str) -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", &format!("import {modules}")])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if ok {
-        return true;
-    }
-    let required = std::env::var("NAVIFLEET_REQUIRE_PY").is_ok_and(|v| v == "1");
-    assert!(!required, "{test}: NAVIFLEET_REQUIRE_PY=1 but python3 lacks {modules} (pip install {pip_packages})");
-    // Written to the stderr handle, not with eprintln!, so the test harness does not swallow it.
-    use std::io::Write;
-    let _ = writeln!(
-        std::io::stderr(),
-        "\n!!!!!!!! SKIPPED {test}: python3 lacks {modules}; \
-         set NAVIFLEET_REQUIRE_PY=1 to make this a failure !!!!!!!!\n"
-    );
-    false
-}
+/// The Python gate of the interop tests (one copy, in the protocol's test kit).
+pub use navifleet_protocol::testkit::python_has;
 
 /// Runs `python3 tests-py/<script> args...` and panics with its output on failure.
 pub fn run_python(script: &str, args: &[&std::ffi::OsStr]) -> String {

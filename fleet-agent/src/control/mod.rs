@@ -513,7 +513,7 @@ impl<'a> Episode<'a> {
                 &self.settings.limits,
                 tick_started,
             )?;
-            let applied = env.apply(decision.command)?;
+            let applied = env.apply_decision(decision.command, decision.followed_waypoint())?;
             tick += 1;
             self.ticks += 1;
             // An intervention is a takeover: a run of consecutive ticks someone else commanded.

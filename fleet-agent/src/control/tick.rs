@@ -54,6 +54,13 @@ impl TickDecision {
         self.step.as_ref().and_then(|s| s.samples.first().cloned()).unwrap_or_default()
     }
 
+    /// The waypoint (metres, robot frame) the command follows, when the robot is to drive on
+    /// it: the policy ran, the goal is not latched, no overrun, nothing unhealthy.
+    pub fn followed_waypoint(&self) -> Option<[f64; 2]> {
+        let s = self.step.as_ref()?;
+        (s.inferred && !s.reached_goal && !self.overrun && self.unhealthy.is_none()).then_some(s.waypoint)
+    }
+
     /// The navigator localised at the goal and stopped for good.
     pub fn at_goal(&self) -> bool {
         self.step.as_ref().is_some_and(|s| s.reached_goal)
@@ -138,8 +145,10 @@ mod tests {
         assert_eq!((d.command, d.overrun, d.unhealthy.clone()), (VelocityCommand { v: 0.2, w: -0.3 }, false, None));
         assert_eq!(d.waypoints(), vec![[0.05, 0.0], [0.1, 0.0]]);
         assert!(d.inferred() && !d.at_goal());
+        assert_eq!(d.followed_waypoint(), Some([0.1, 0.0]));
         let late = judge(Ok(step(0.1, 0.1)), Duration::from_millis(101), &LIMITS);
         assert_eq!((late.command, late.overrun), (VelocityCommand::default(), true));
+        assert_eq!(late.followed_waypoint(), None, "an overrun stops a waypoint-following robot too");
         assert!(late.unhealthy.is_none(), "an overrun alone does not reject; the episode's fraction does");
     }
 

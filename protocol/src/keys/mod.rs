@@ -7,11 +7,13 @@
 //! ([`crate::ids`]) or canonical decimal numbers, so a built key never contains `*`, `$`, `#` or `?`.
 //!
 //! The families, grouped by plane, are in [`train`] (membership, the data plane, evaluation),
-//! [`distribution`] (checkpoints and the fleet) and [`admin`] (the operator's rollout endpoint);
+//! [`distribution`] (checkpoints and the fleet), [`admin`] (the operator's rollout endpoint) and
+//! [`environment`] (outside simulators' reset / act queryables);
 //! the table is [`FAMILIES`].
 
 pub mod admin;
 pub mod distribution;
+pub mod environment;
 pub mod train;
 
 use crate::error::{Error, Result};
@@ -51,6 +53,8 @@ pub const FAMILIES: &[Family] = &[
     distribution::EPISODE_CHUNK,
     distribution::EPISODE_ACK,
     admin::ROLLOUT_ADMIN,
+    environment::ENV_RESET,
+    environment::ENV_ACT,
 ];
 
 fn is_var(segment: &str) -> bool {

@@ -1,4 +1,5 @@
-//! Message types, one file per plane (and one for rollout administration). Plain serde structs:
+//! Message types, one file per plane (and one for rollout administration, one for the
+//! environment protocol). Plain serde structs:
 //! every field carries a doc comment saying why it exists; invariants beyond the serde shape are
 //! in each type's [`Validate`](crate::Validate) impl, which runs on both encode and decode.
 //!
@@ -7,6 +8,7 @@
 
 pub mod checkpoint;
 pub mod data;
+pub mod environment;
 pub mod eval;
 pub mod fleet;
 pub mod rollout;
@@ -15,6 +17,7 @@ pub mod sample;
 
 pub use checkpoint::*;
 pub use data::*;
+pub use environment::*;
 pub use eval::*;
 pub use fleet::*;
 pub use rollout::*;

@@ -563,9 +563,113 @@ fn rollout_messages() -> impl Strategy<Value = AnyMessage> {
     ]
 }
 
+fn finite() -> impl Strategy<Value = f64> {
+    -1.0e6f64..1.0e6f64
+}
+
+/// A valid image: raw RGB8 of its size, or bytes behind a JPEG start-of-image marker.
+fn env_image(w: u32, h: u32) -> impl Strategy<Value = EnvImage> {
+    prop_oneof![
+        vec(any::<u8>(), (w * h * 3) as usize).prop_map(move |data| EnvImage {
+            encoding: ImageEncoding::Rgb8,
+            width: w,
+            height: h,
+            data
+        }),
+        vec(any::<u8>(), 0..32).prop_map(move |tail| {
+            let mut data = vec![0xFF, 0xD8, 0xFF];
+            data.extend(tail);
+            EnvImage { encoding: ImageEncoding::Jpeg, width: w, height: h, data }
+        }),
+    ]
+}
+
+fn env_observation() -> impl Strategy<Value = EnvObservation> {
+    (1u32..5, 1u32..5)
+        .prop_flat_map(|(w, h)| (env_image(w, h), finite(), finite(), finite(), 0.0f64..1.0e6))
+        .prop_map(|(image, x, y, yaw, time_s)| EnvObservation { image, pose: EnvPose { x, y, yaw }, time_s })
+}
+
+fn env_info() -> impl Strategy<Value = Vec<EnvInfoEntry>> {
+    vec(("[a-z_.]{1,12}", text()).prop_map(|(key, value)| EnvInfoEntry { key, value }), 0..3)
+}
+
+fn env_messages() -> impl Strategy<Value = AnyMessage> {
+    let task = (text(), any::<u64>(), text(), any::<u64>()).prop_map(|(scene, world_seed, task, seed)| EnvTask {
+        scene,
+        world_seed,
+        task,
+        seed,
+    });
+    let reset = (1u64.., task).prop_map(|(episode, task)| AnyMessage::EnvReset(EnvReset { episode, task }));
+    let kind = prop_oneof![Just(EnvActionKind::Velocity), Just(EnvActionKind::Waypoint)];
+    let node = |w, h| {
+        (env_image(w, h), proptest::option::of([finite(), finite()]))
+            .prop_map(|(image, position)| EnvMapNode { image, position })
+    };
+    let started = (1u32..4, 1u32..4, 1usize..4)
+        .prop_flat_map(move |(w, h, n)| {
+            (
+                (any::<u64>(), text(), text(), kind.clone()),
+                (0.1f64..100.0, 0.01f64..10.0, 0.01f64..10.0),
+                (vec(node(w, h), n), 0..n as u32, proptest::option::of([finite(), finite()])),
+                (env_observation(), env_info()),
+            )
+        })
+        .prop_map(|((episode, map_id, world_id, action), (rate, v, w), (map, goal, goal_position), (obs, info))| {
+            AnyMessage::EnvStarted(EnvStarted {
+                episode,
+                map_id,
+                world_id,
+                action,
+                control_rate_hz: rate,
+                max_v: v,
+                max_w: w,
+                map,
+                goal_node: goal,
+                goal_position,
+                observation: obs,
+                info,
+            })
+        });
+    let action = prop_oneof![
+        (finite(), finite()).prop_map(|(v, w)| EnvAction::Velocity { v, w }),
+        (finite(), finite()).prop_map(|(x, y)| EnvAction::Waypoint { x, y }),
+    ];
+    let act = (1u64.., 1u32.., action)
+        .prop_map(|(episode, step, action)| AnyMessage::EnvAct(EnvAct { episode, step, action }));
+    let done = proptest::option::of(prop_oneof![
+        Just(EnvTermination::GoalReached),
+        Just(EnvTermination::Timeout),
+        Just(EnvTermination::Stuck),
+        Just(EnvTermination::Cancelled),
+        Just(EnvTermination::Failed),
+    ]);
+    let step = (any::<u64>(), any::<u32>(), env_observation(), any::<bool>(), any::<bool>(), done, env_info())
+        .prop_map(|(episode, step, observation, collided, success, done, info)| {
+            AnyMessage::EnvStep(EnvStep { episode, step, observation, collided, success, done, info })
+        });
+    let error_kind = prop_oneof![
+        Just(EnvErrorKind::BadRequest),
+        Just(EnvErrorKind::NotRunning),
+        Just(EnvErrorKind::BadTask),
+        Just(EnvErrorKind::Failed),
+    ];
+    let refusal = (any::<u64>(), error_kind, text())
+        .prop_map(|(episode, kind, message)| AnyMessage::EnvRefusal(EnvRefusal { episode, kind, message }));
+    prop_oneof![reset, started, act, step, refusal]
+}
+
 /// Any valid message of any kind.
 pub fn any_message() -> impl Strategy<Value = AnyMessage> {
-    prop_oneof![data_messages(), eval_messages(), checkpoint_messages(), fleet_messages(), rollout_messages()]
+    prop_oneof![
+        data_messages(),
+        eval_messages(),
+        checkpoint_messages(),
+        fleet_messages(),
+        rollout_messages(),
+        env_messages()
+    ]
 }
 
 /// One valid message per kind, deterministic (seeds for the mutation fuzzer and the corpus).

@@ -241,20 +241,7 @@ fn drive(policy: &Policy, sim: &SimConfig, spec: &EvalEpisodeSpec, params: &Epis
         .collect::<Result<Vec<_>>>()?;
     let node_refs: Vec<&[u8]> = nodes.iter().map(Vec::as_slice).collect();
     let robot = &sim.robot;
-    let cfg = NavigatorConfig {
-        num_samples: params.num_samples as usize,
-        steps: params.k as usize,
-        prior: Some(prior_kind(params.prior)),
-        rate_hz: robot.control_hz,
-        max_v: robot.max_v,
-        max_w: robot.max_w,
-        ..NavigatorConfig::default()
-    };
-    let cfg = NavigatorConfig {
-        radius: params.navigator.radius.unwrap_or(cfg.radius),
-        goal_stop_distance: params.navigator.goal_stop_distance.or(cfg.goal_stop_distance),
-        ..cfg
-    };
+    let cfg = navigator_config(params, robot.control_hz, robot.max_v, robot.max_w);
     let nav = TopoNavigator::new(policy.clone(), &node_refs, cfg).context("setting up the navigator")?;
     if sim.camera.width * 3 != sim.camera.height * 4 {
         tracing::debug!(
@@ -293,8 +280,27 @@ fn drive(policy: &Policy, sim: &SimConfig, spec: &EvalEpisodeSpec, params: &Epis
     })
 }
 
+/// The navigation loop's settings for a job's `params` on a robot with this rate and these
+/// limits (the simulated robot's, or what an environment server reports).
+pub(super) fn navigator_config(params: &EpisodeParams, rate_hz: f64, max_v: f64, max_w: f64) -> NavigatorConfig {
+    let cfg = NavigatorConfig {
+        num_samples: params.num_samples as usize,
+        steps: params.k as usize,
+        prior: Some(prior_kind(params.prior)),
+        rate_hz,
+        max_v,
+        max_w,
+        ..NavigatorConfig::default()
+    };
+    NavigatorConfig {
+        radius: params.navigator.radius.unwrap_or(cfg.radius),
+        goal_stop_distance: params.navigator.goal_stop_distance.or(cfg.goal_stop_distance),
+        ..cfg
+    }
+}
+
 /// Where a tick's localisation and action come from.
-enum Drive {
+pub(super) enum Drive {
     /// The policy alone ([`TopoNavigator::step`]).
     Policy,
     /// The true node, then the policy's action ([`TopoNavigator::step_at_node`]).
@@ -308,7 +314,7 @@ enum Drive {
 /// the adaptation obstacles, as the demonstrating expert does) and its path follower, heading for
 /// the map node the learned localisation chose as the sub-goal. It replans only when the sub-goal
 /// changes, so between changes it follows one path like the demonstrating expert.
-struct ExpertDrive {
+pub(super) struct ExpertDrive {
     planner: Planner,
     robot: RobotConfig,
     expert: ExpertConfig,
@@ -372,22 +378,27 @@ impl ExpertDrive {
 ///
 /// Every tick that localised also records how far the navigator's node was from the node nearest
 /// the exact pose, for the episode's diagnosis.
-struct NavController {
+pub(super) struct NavController {
     nav: TopoNavigator,
     transform: FrameTransform,
     rng: StdRng,
-    error: Option<anyhow::Error>,
+    /// The first error of a control step (the robot is stopped from then on).
+    pub(super) error: Option<anyhow::Error>,
     inference: Duration,
     inferred: u32,
     drive: Drive,
     /// Map node positions (the truth the localisation is compared with).
     nodes: Vec<Point>,
-    abs_errors: Vec<u32>,
-    last_bumper: bool,
+    /// |localised node − true node| of every tick that localised.
+    pub(super) abs_errors: Vec<u32>,
+    /// The bumper at the last tick.
+    pub(super) last_bumper: bool,
+    /// The waypoint (metres, robot frame) the last command follows; `None` when it stops.
+    pub(super) last_waypoint: Option<[f64; 2]>,
 }
 
 impl NavController {
-    fn new(nav: TopoNavigator, transform: FrameTransform, seed: u64) -> Self {
+    pub(super) fn new(nav: TopoNavigator, transform: FrameTransform, seed: u64) -> Self {
         Self {
             nav,
             transform,
@@ -399,17 +410,19 @@ impl NavController {
             nodes: Vec::new(),
             abs_errors: Vec::new(),
             last_bumper: false,
+            last_waypoint: None,
         }
     }
 
     /// Drives with `drive`, comparing the localisation with the nearest of `nodes` (the map's
     /// node positions; without them no error is recorded).
-    fn with_oracle(self, drive: Drive, nodes: Vec<Point>) -> Self {
+    pub(super) fn with_oracle(self, drive: Drive, nodes: Vec<Point>) -> Self {
         Self { drive, nodes, ..self }
     }
 
     fn try_act(&mut self, obs: &Observation<'_>) -> Result<Command> {
         self.last_bumper = obs.bumper;
+        self.last_waypoint = None;
         let frame = self.transform.apply(obs.image, obs.width, obs.height)?;
         let truth = true_closest_node(&self.nodes, obs.odometry.point());
         let (step, command) = match &mut self.drive {
@@ -434,6 +447,9 @@ impl NavController {
                 (s, c)
             }
         };
+        if step.inferred && !step.reached_goal && !matches!(self.drive, Drive::ExpertActions(_)) {
+            self.last_waypoint = Some(step.waypoint);
+        }
         if step.inferred {
             self.inference += step.inference_time;
             self.inferred += 1;
@@ -445,7 +461,7 @@ impl NavController {
     }
 
     /// Mean wall time of the steps that ran the policy, in milliseconds (0 if none did).
-    fn mean_inference_ms(&self) -> f32 {
+    pub(super) fn mean_inference_ms(&self) -> f32 {
         if self.inferred == 0 { 0.0 } else { (self.inference.as_secs_f64() * 1e3 / f64::from(self.inferred)) as f32 }
     }
 }
@@ -466,7 +482,7 @@ impl Controller for NavController {
 }
 
 /// At most `max` points, evenly spaced over the path, first and last kept.
-fn subsample(points: &[[f64; 2]], max: usize) -> Vec<[f32; 2]> {
+pub(super) fn subsample(points: &[[f64; 2]], max: usize) -> Vec<[f32; 2]> {
     let f = |p: &[f64; 2]| [p[0] as f32, p[1] as f32];
     let n = points.len();
     if n <= max {
@@ -479,7 +495,7 @@ fn subsample(points: &[[f64; 2]], max: usize) -> Vec<[f32; 2]> {
 }
 
 /// The error and its causes on one line (as the binary prints them), cut to the wire's limit.
-fn one_line(e: &anyhow::Error) -> String {
+pub(super) fn one_line(e: &anyhow::Error) -> String {
     let mut s = format!("{e:#}").replace('\n', " ");
     if s.len() > MAX_TEXT_LEN {
         let mut cut = MAX_TEXT_LEN - 3;

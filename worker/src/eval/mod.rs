@@ -6,6 +6,7 @@
 //! | [`episode`] | [`run_episode`]: one [`EvalEpisodeSpec`] → one [`EvalResult`], no networking; the oracles |
 //! | [`diagnosis`] | localisation error against the exact pose, the episode's failure class |
 //! | [`frames`] | camera frames → model inputs with the training transform |
+//! | [`remote`] | [`remote::run_remote_episode`]: the same episode against an environment server (`--eval-environment zenoh`) |
 //! | [`net`] | the job loop inside `serve`: eval token, jobs, verified checkpoint fetch, results |
 //!
 //! `eval-local` is the offline twin of the distributed evaluation: the same `run_episode`, with
@@ -16,6 +17,7 @@ pub mod diagnosis;
 pub mod episode;
 mod frames;
 pub mod net;
+pub mod remote;
 
 use std::fmt;
 use std::io::Write;

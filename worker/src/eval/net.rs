@@ -7,9 +7,13 @@
 //!
 //! A job whose checkpoint cannot be fetched or loaded is answered with an errored result per
 //! episode, so the trainer reports it at once instead of waiting for the deadline.
+//!
+//! The episodes run in the built-in simulator with the job's simulator config, or, with
+//! [`EvalEnvironment::Zenoh`], on an outside simulator serving the environment protocol
+//! ([`super::remote`]); the job and its results are the same either way.
 
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
 use burn::tensor::Device;
@@ -17,12 +21,14 @@ use navifleet_policy::Policy;
 use navifleet_policy::checkpoint::decode_policy_blob;
 use navifleet_protocol::transfer::{CheckpointFetcher, CheckpointServer, CheckpointStore, FetchConfig, TrustedKeys};
 use navifleet_protocol::{
-    CheckpointId, EvalEpisodeSpec, EvalJob, EvalResult, Keys, TrafficClass, Validate, WorkerId, decode, encode,
+    CheckpointId, EnvClient, EnvClientConfig, EvalEpisodeSpec, EvalJob, EvalResult, Keys, TrafficClass, Validate,
+    WorkerId, decode, encode,
 };
 use navifleet_sim::SimConfig;
 use tokio::sync::mpsc;
 
 use super::episode::{EpisodeParams, blank_result, run_episode};
+use super::remote::run_remote_episode;
 
 /// Jobs waiting behind the running one; more are dropped (the trainer re-sends on its deadline).
 const MAX_QUEUED_JOBS: usize = 16;
@@ -36,6 +42,25 @@ pub struct EvalService {
     pub cache: PathBuf,
     /// The device policies are loaded onto (`--eval-device`).
     pub device: Device,
+    /// Where the episodes run.
+    pub environment: EvalEnvironment,
+}
+
+/// Where evaluation episodes run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum EvalEnvironment {
+    /// The built-in simulator, configured by each job's `sim_config`.
+    Sim,
+    /// An environment server (outside simulator) on the deployment's network; jobs'
+    /// `sim_config` is not used.
+    Zenoh(EnvClientConfig),
+}
+
+/// What an episode runs in once a job is prepared.
+#[derive(Clone)]
+enum World {
+    Sim(Arc<SimConfig>),
+    Remote(Arc<Mutex<EnvClient>>),
 }
 
 /// Runs until the session closes or the task is aborted.
@@ -61,19 +86,37 @@ pub async fn run(session: zenoh::Session, keys: Keys, worker: WorkerId, svc: Eva
         session.liveliness().declare_token(keys.eval_worker(&worker)).await.map_err(zerr("declare eval token"))?;
     tracing::info!(worker = %worker, cache = %svc.cache.display(), "evaluation service ready");
     let fetcher = CheckpointFetcher::new(&session, keys.clone(), FetchConfig::default());
+    let remote = match &svc.environment {
+        EvalEnvironment::Sim => None,
+        EvalEnvironment::Zenoh(cfg) => {
+            let (s, k, c) = (session.clone(), keys.clone(), cfg.clone());
+            let client = tokio::task::spawn_blocking(move || EnvClient::new(&s, &k, &c))
+                .await
+                .context("setting up the environment client")?
+                .context("the evaluation's environment client")?;
+            tracing::info!(env = %client.env(), "evaluation episodes run on an environment server");
+            Some(Arc::new(Mutex::new(client)))
+        }
+    };
     let mut loaded: Option<(CheckpointId, Policy)> = None;
     let results_key = keys.eval_results(&worker);
     while let Some(job) = rx.recv().await {
         tracing::info!(job = job.job, eval = job.eval, checkpoint = %job.checkpoint, episodes = job.episodes.len(), k = job.k, "eval job");
         let params = EpisodeParams::from_job(&job, worker.clone());
-        let setup = prepare(&job, &fetcher, &svc, &store, &mut loaded).await;
+        let setup = prepare(&job, &fetcher, &svc, &store, &mut loaded, remote.as_ref()).await;
         for spec in &job.episodes {
             let result = match &setup {
-                Ok((policy, sim)) => {
-                    let (policy, sim, s, params) = (policy.clone(), sim.clone(), spec.clone(), params.clone());
-                    tokio::task::spawn_blocking(move || run_episode(&policy, &sim, &s, &params))
-                        .await
-                        .unwrap_or_else(|e| errored_for(&job, spec, &worker, format!("episode task failed: {e}")))
+                Ok((policy, world)) => {
+                    let (policy, world, s, params) = (policy.clone(), world.clone(), spec.clone(), params.clone());
+                    tokio::task::spawn_blocking(move || match world {
+                        World::Sim(sim) => run_episode(&policy, &sim, &s, &params),
+                        World::Remote(client) => {
+                            let mut client = client.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                            run_remote_episode(&policy, &mut client, &s, &params)
+                        }
+                    })
+                    .await
+                    .unwrap_or_else(|e| errored_for(&job, spec, &worker, format!("episode task failed: {e}")))
                 }
                 Err(reason) => errored_for(&job, spec, &worker, reason.clone()),
             };
@@ -93,22 +136,30 @@ pub async fn run(session: zenoh::Session, keys: Keys, worker: WorkerId, svc: Eva
     Ok(())
 }
 
-/// The job's policy (fetched, verified, loaded; reused across jobs of one checkpoint) and
-/// simulator configuration, or why they are not available.
+/// The job's policy (fetched, verified, loaded; reused across jobs of one checkpoint) and what
+/// its episodes run in (the job's simulator configuration, or the environment server), or why
+/// they are not available.
 async fn prepare(
     job: &EvalJob,
     fetcher: &CheckpointFetcher,
     svc: &EvalService,
     store: &Arc<CheckpointStore>,
     loaded: &mut Option<(CheckpointId, Policy)>,
-) -> std::result::Result<(Policy, SimConfig), String> {
-    let sim: SimConfig =
-        toml::from_str(&job.sim_config).map_err(|e| format!("the job's sim config does not parse: {e}"))?;
-    sim.validate().map_err(|e| format!("the job's sim config is invalid: {e}"))?;
+    remote: Option<&Arc<Mutex<EnvClient>>>,
+) -> std::result::Result<(Policy, World), String> {
+    let world = match remote {
+        Some(client) => World::Remote(client.clone()),
+        None => {
+            let sim: SimConfig =
+                toml::from_str(&job.sim_config).map_err(|e| format!("the job's sim config does not parse: {e}"))?;
+            sim.validate().map_err(|e| format!("the job's sim config is invalid: {e}"))?;
+            World::Sim(Arc::new(sim))
+        }
+    };
     if let Some((id, policy)) = loaded.as_ref()
         && *id == job.checkpoint
     {
-        return Ok((policy.clone(), sim));
+        return Ok((policy.clone(), world));
     }
     let outcome = fetcher
         .fetch(&job.checkpoint, &svc.trusted, store, |p| {
@@ -132,7 +183,7 @@ async fn prepare(
     .await
     .map_err(|e| format!("loading task failed: {e}"))??;
     *loaded = Some((job.checkpoint.clone(), policy.clone()));
-    Ok((policy, sim))
+    Ok((policy, world))
 }
 
 /// A result that says the episode could not be run, and why.

@@ -7,10 +7,11 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use navifleet_dataset::SampleConfig;
 use navifleet_protocol::messages::sample::{MAX_FRAMES, MAX_IMAGE_SIDE, MAX_WAYPOINTS};
-use navifleet_protocol::{Keys, NetworkConfig, Role, WorkerId};
+use navifleet_protocol::{EnvClientConfig, Keys, NetworkConfig, Role, WorkerId};
 use serde::Deserialize;
 
 use super::ServeArgs;
+use crate::eval::net::EvalEnvironment;
 use crate::pool;
 
 /// Default period of the full shard announcement, milliseconds.
@@ -50,8 +51,31 @@ pub struct ServeFile {
     pub rescan_ms: Option<u64>,
     /// How samples are built; must match the trainer's (the announcement carries its digest).
     pub sample: SampleConfig,
+    /// Where evaluation episodes run (`[eval]`).
+    pub eval: EvalFile,
     /// The Zenoh session (mode, endpoints, lease, TLS/ACL file).
     pub network: Option<NetworkConfig>,
+}
+
+/// Where evaluation episodes run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum EvalEnvironmentKind {
+    /// The built-in simulator, with each job's simulator config.
+    #[default]
+    Sim,
+    /// An environment server on the deployment's network (`[eval.zenoh]`, `--eval-env-id`).
+    Zenoh,
+}
+
+/// `[eval]` of the serve config.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalFile {
+    /// `sim` (default) or `zenoh`.
+    pub environment: EvalEnvironmentKind,
+    /// The environment server and the client's patience, for `environment = "zenoh"`.
+    pub zenoh: EnvClientConfig,
 }
 
 impl ServeFile {
@@ -96,6 +120,8 @@ pub struct ServeConfig {
     pub rescan: Option<Duration>,
     /// How samples are built.
     pub sample: SampleConfig,
+    /// Where evaluation episodes run.
+    pub eval_environment: EvalEnvironment,
     /// The Zenoh session.
     pub network: NetworkConfig,
     /// Stop when the parent process exits (`--exit-with-parent`; flag only).
@@ -117,6 +143,16 @@ impl ServeConfig {
         let threads = args.threads.map(|t| t as usize).or(file.threads).unwrap_or_else(pool::default_threads);
         let frame_cache_mb = args.frame_cache_mb.or(file.frame_cache_mb).unwrap_or(DEFAULT_FRAME_CACHE_MB);
         let network = args.net.apply(file.network.clone().unwrap_or_else(|| NetworkConfig::for_role(Role::Member)));
+        let eval_environment = match args.eval_environment.unwrap_or(file.eval.environment) {
+            EvalEnvironmentKind::Sim => EvalEnvironment::Sim,
+            EvalEnvironmentKind::Zenoh => {
+                let mut client = file.eval.zenoh.clone();
+                if let Some(id) = &args.eval_env_id {
+                    client.env = id.clone();
+                }
+                EvalEnvironment::Zenoh(client)
+            }
+        };
         let config = ServeConfig {
             data,
             id,
@@ -134,6 +170,7 @@ impl ServeConfig {
             max_leases: args.max_leases.or(file.max_leases).unwrap_or(DEFAULT_MAX_LEASES),
             rescan: args.rescan_ms.or(file.rescan_ms).filter(|&ms| ms > 0).map(Duration::from_millis),
             sample: file.sample,
+            eval_environment,
             network,
             exit_with_parent: args.exit_with_parent,
         };
@@ -181,6 +218,9 @@ impl ServeConfig {
         let side = u32::from(MAX_IMAGE_SIDE);
         if s.image_size.width > side || s.image_size.height > side {
             bail!("[sample] image_size is over the wire format's {side} pixels per side");
+        }
+        if let EvalEnvironment::Zenoh(client) = &self.eval_environment {
+            client.validate().context("invalid [eval.zenoh] settings (--eval-env-id)")?;
         }
         self.network.validate().context("invalid network settings")?;
         Ok(())
@@ -255,6 +295,7 @@ mod tests {
         assert_eq!(file.frame_cache_mb, Some(DEFAULT_FRAME_CACHE_MB));
         assert_eq!(file.max_leases, Some(DEFAULT_MAX_LEASES));
         assert_eq!(file.sample, SampleConfig::default());
+        assert_eq!(file.eval, EvalFile::default());
         assert_eq!(file.network, Some(NetworkConfig::for_role(Role::Member)));
     }
 
@@ -299,6 +340,28 @@ mod tests {
         assert_eq!(c.frame_cache_bytes_per_thread, DEFAULT_FRAME_CACHE_MB << 20);
         assert_eq!(c.network.connect, ["tcp/10.0.0.1:7447"]);
         assert_eq!(c.network.lease_ms, 5000, "the file's network settings stay under the flags");
+    }
+
+    #[test]
+    fn the_eval_environment_comes_from_the_file_and_the_flags() {
+        let c = ServeConfig::resolve(&args(&["--data", "d", "--id", "w"])).unwrap();
+        assert_eq!(c.eval_environment, EvalEnvironment::Sim);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("serve.toml");
+        std::fs::write(&path, "[eval]\nenvironment = \"zenoh\"\n[eval.zenoh]\nenv = \"habitat\"\nattempts = 5\n")
+            .unwrap();
+        let p = path.to_str().unwrap();
+        let c = ServeConfig::resolve(&args(&["--data", "d", "--id", "w", "--config", p])).unwrap();
+        let want = EnvClientConfig { env: "habitat".into(), attempts: 5, ..EnvClientConfig::default() };
+        assert_eq!(c.eval_environment, EvalEnvironment::Zenoh(want.clone()));
+        let c = ServeConfig::resolve(&args(&["--data", "d", "--id", "w", "--config", p, "--eval-env-id", "isaac"]))
+            .unwrap();
+        assert_eq!(c.eval_environment, EvalEnvironment::Zenoh(EnvClientConfig { env: "isaac".into(), ..want }));
+        let c = ServeConfig::resolve(&args(&["--data", "d", "--id", "w", "--config", p, "--eval-environment", "sim"]))
+            .unwrap();
+        assert_eq!(c.eval_environment, EvalEnvironment::Sim);
+        let bad = ["--data", "d", "--id", "w", "--eval-environment", "zenoh", "--eval-env-id", "a/b"];
+        assert!(format!("{:#}", ServeConfig::resolve(&args(&bad)).unwrap_err()).contains("[eval.zenoh]"));
     }
 
     #[test]

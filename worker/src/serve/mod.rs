@@ -81,6 +81,13 @@ pub struct ServeArgs {
     /// Device evaluation rollouts run on: flex (CPU), tch, tch-cuda:N, cuda:N (cargo features).
     #[arg(long, value_name = "DEVICE", env = "NAVIFLEET_EVAL_DEVICE", default_value = "flex")]
     pub eval_device: String,
+    /// Where evaluation episodes run: `sim` (the built-in simulator) or `zenoh` (an outside
+    /// simulator serving the environment protocol; `[eval.zenoh]`). Default: the config's, else sim.
+    #[arg(long, value_enum, value_name = "KIND", env = "NAVIFLEET_EVAL_ENVIRONMENT")]
+    pub eval_environment: Option<config::EvalEnvironmentKind>,
+    /// The environment server's id for `--eval-environment zenoh` (`[eval.zenoh] env`).
+    #[arg(long, value_name = "ID", env = "NAVIFLEET_EVAL_ENV_ID")]
+    pub eval_env_id: Option<String>,
     /// Network settings.
     #[command(flatten)]
     pub net: NetworkArgs,
@@ -127,7 +134,12 @@ pub fn run(args: &ServeArgs) -> Result<ServeReport> {
         let trusted = navifleet_protocol::transfer::TrustedKeys::load(&args.trusted_keys, &[] as &[&str])
             .context("loading --trusted-key")?;
         let device = args.eval_device.parse::<navifleet_policy::device::DeviceSpec>()?.device()?;
-        Some(crate::eval::net::EvalService { trusted, cache: args.checkpoint_cache.clone(), device })
+        Some(crate::eval::net::EvalService {
+            trusted,
+            cache: args.checkpoint_cache.clone(),
+            device,
+            environment: config.eval_environment.clone(),
+        })
     };
     // Zenoh runs its own runtimes; this one only drives the worker's few tasks.
     let runtime = tokio::runtime::Builder::new_multi_thread()
