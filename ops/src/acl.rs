@@ -36,6 +36,13 @@
 //!   subscriber with history); reads `ckpt/latest` (advanced subscriber, read only); fetches
 //!   checkpoint manifests and chunks, and serves the checkpoints it holds to its peers (the
 //!   agent's `checkpoints.serve_peers`, on by default). Nothing of another robot.
+//! * **environment server E** (an outside simulator, `python -m navifleet_env --env-id E`):
+//!   serves its own `env/E/reset` and `env/E/act` and nothing else; it cannot read or write any
+//!   training, fleet or checkpoint key.
+//! * **workers and robots** also query every environment server's `env/*/reset` and
+//!   `env/*/act` (`--eval-environment zenoh`, the agent's `kind = "zenoh"`): a client of a
+//!   simulator sends actions and receives camera frames, and the server it talks to is the one
+//!   holding the certificate of that id.
 //! * **operator**: queries the rollout daemon's `rollout/admin` (every `rollout ...` and
 //!   `fleet status` command is one typed request there), reads `fleet/status/*` and
 //!   `ckpt/latest`. It cannot publish anything.
@@ -70,7 +77,7 @@
 
 use std::fmt;
 
-use navifleet_protocol::{Keys, RobotId, WorkerId};
+use navifleet_protocol::{EnvId, Keys, RobotId, WorkerId};
 use zenoh::key_expr::KeyExpr;
 
 use crate::error::{OpsError, Result};
@@ -363,6 +370,7 @@ fn worker_rules(keys: &Keys, id: &str) -> Result<Vec<Rule>> {
     g.watch("trainer", &[keys.trainer()], "the trainer's liveliness (a worker drops its leases when the trainer goes)");
     let ckpt = [keys.all_ckpt_manifests(), keys.all_ckpt_chunks()];
     g.query("ckpt-fetch", &ckpt, "fetches the checkpoint of an eval job (signed manifest, verified chunks)");
+    g.query("env", &env_keys(keys), "runs evaluation episodes on an environment server (--eval-environment zenoh)");
     g.serve(
         "ckpt-serve",
         &ckpt,
@@ -384,11 +392,24 @@ fn robot_rules(keys: &Keys, id: &str) -> Result<Vec<Rule>> {
     g.follow("latest", &keys.ckpt_latest(), "read-only checkpoint announcements (cannot announce: no put, no cache)");
     let ckpt = [keys.all_ckpt_manifests(), keys.all_ckpt_chunks()];
     g.query("ckpt-fetch", &ckpt, "fetches the checkpoint it is told to run (signed manifest, verified chunks)");
+    g.query("env", &env_keys(keys), "drives an outside simulator (the agent's [environment] kind = \"zenoh\")");
     g.serve(
         "ckpt-serve",
         &ckpt,
         "serves checkpoints it holds to peers (agent checkpoints.serve_peers); safe: signed, verified",
     );
+    Ok(g.rules)
+}
+
+/// Every environment server's queryables, for the clients (workers, robots).
+fn env_keys(keys: &Keys) -> [String; 2] {
+    [keys.all_env_resets(), keys.all_env_acts()]
+}
+
+fn environment_rules(keys: &Keys, id: &str) -> Result<Vec<Rule>> {
+    let e = EnvId::new(id).map_err(|e| OpsError::field("environments.id", e.to_string()))?;
+    let mut g = Grants::new(id);
+    g.serve("env", &[keys.env_reset(&e), keys.env_act(&e)], "its own reset and act queryables, nothing else");
     Ok(g.rules)
 }
 
@@ -427,6 +448,7 @@ pub fn policy(inventory: &Inventory, router: &str) -> Result<AccessPolicy> {
             Role::Worker => worker_rules(&keys, &node.id)?,
             Role::Robot => robot_rules(&keys, &node.id)?,
             Role::Operator => operator_rules(&keys, &node.id),
+            Role::Environment => environment_rules(&keys, &node.id)?,
         };
         nodes.push(NodeRules { node: node.id.clone(), role: node.role, rules });
     }

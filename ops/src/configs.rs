@@ -120,6 +120,7 @@ fn node_header(n: &NodeRules) -> String {
         }
         Role::Robot => "a robot (its local router or agent): only its own fleet keys, its desired state, checkpoints",
         Role::Operator => "an operator: the rollout admin queryable, read-only status and announcements",
+        Role::Environment => "an environment server (outside simulator): only its own env/<id>/{reset,act} queryables",
     };
     format!("──── {} ({}) ────\n{why}", n.node, n.role.name())
 }

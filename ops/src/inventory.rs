@@ -23,6 +23,9 @@
 //!
 //! [[operators]]
 //! id = "ops1"
+//!
+//! [[environments]]            # outside simulators serving the environment protocol
+//! id = "sim-1"                # = its --env-id
 //! ```
 //!
 //! Every id is a certificate common name, and the site routers' access control tells nodes apart
@@ -38,7 +41,7 @@ use std::str::FromStr;
 
 use navifleet_protocol::ids::validate_segment;
 use navifleet_protocol::messages::fleet::{MAX_ROBOT_GROUPS, valid_group_name};
-use navifleet_protocol::{Deployment, Keys, RobotId, WorkerId};
+use navifleet_protocol::{Deployment, EnvId, Keys, RobotId, WorkerId};
 use serde::Deserialize;
 
 use crate::error::{OpsError, Result};
@@ -67,6 +70,8 @@ pub enum Role {
     Robot,
     /// A person's admin CLI (`navifleet-trainer rollout ...`, `fleet status`).
     Operator,
+    /// An outside simulator serving the environment protocol (`python -m navifleet_env`).
+    Environment,
 }
 
 impl Role {
@@ -78,6 +83,7 @@ impl Role {
             Role::Worker => "workers",
             Role::Robot => "robots",
             Role::Operator => "operators",
+            Role::Environment => "environments",
         }
     }
 
@@ -89,6 +95,7 @@ impl Role {
             Role::Worker => "worker",
             Role::Robot => "robot",
             Role::Operator => "operator",
+            Role::Environment => "environment",
         }
     }
 }
@@ -164,6 +171,9 @@ pub struct Inventory {
     /// Operators.
     #[serde(default)]
     pub operators: Vec<NodeSpec>,
+    /// Environment servers (outside simulators); each id is the server's `--env-id`.
+    #[serde(default)]
+    pub environments: Vec<NodeSpec>,
 }
 
 /// One node of any role, as the PKI sees it.
@@ -205,8 +215,12 @@ impl Inventory {
     /// Checks every field; the error names the first bad one.
     pub fn validate(&self) -> Result<()> {
         Deployment::new(self.deployment.as_str()).map_err(|e| OpsError::field("deployment", e.to_string()))?;
-        let total =
-            self.routers.len() + self.trainers.len() + self.workers.len() + self.robots.len() + self.operators.len();
+        let total = self.routers.len()
+            + self.trainers.len()
+            + self.workers.len()
+            + self.robots.len()
+            + self.operators.len()
+            + self.environments.len();
         if total > MAX_NODES {
             return Err(OpsError::field("routers", format!("the inventory has {total} nodes, at most {MAX_NODES}")));
         }
@@ -271,9 +285,12 @@ impl Inventory {
                 }
             }
         }
-        for (section, list) in
-            [("trainers", &self.trainers), ("workers", &self.workers), ("operators", &self.operators)]
-        {
+        for (section, list) in [
+            ("trainers", &self.trainers),
+            ("workers", &self.workers),
+            ("operators", &self.operators),
+            ("environments", &self.environments),
+        ] {
             for (i, n) in list.iter().enumerate() {
                 let at = format!("{section}[{i}]");
                 match section {
@@ -281,6 +298,9 @@ impl Inventory {
                         .map(drop)
                         .map_err(|e| OpsError::field(format!("{at}.id"), e.to_string()))?,
                     "trainers" => check_segment("trainer id", &n.id, &format!("{at}.id"))?,
+                    "environments" => EnvId::new(n.id.as_str())
+                        .map(drop)
+                        .map_err(|e| OpsError::field(format!("{at}.id"), e.to_string()))?,
                     _ => check_segment("operator id", &n.id, &format!("{at}.id"))?,
                 }
                 claim(&n.id, format!("{at}.id"))?;
@@ -344,6 +364,7 @@ impl Inventory {
         nodes.extend(plain(Role::Worker, &self.workers));
         nodes.extend(self.robots.iter().map(|r| Node { id: r.id.clone(), role: Role::Robot, hosts: r.hosts.clone() }));
         nodes.extend(plain(Role::Operator, &self.operators));
+        nodes.extend(plain(Role::Environment, &self.environments));
         nodes
     }
 

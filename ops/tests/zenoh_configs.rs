@@ -12,7 +12,7 @@ use navifleet_ops::acl::{self, AccessPolicy, Flow, Message};
 use navifleet_ops::configs::{self, ConfigOptions};
 use navifleet_ops::inventory::Inventory;
 use navifleet_ops::pki::{self, PkiOptions};
-use navifleet_protocol::{CheckpointId, Deployment, EpisodeId, Keys, RobotId, WorkerId};
+use navifleet_protocol::{CheckpointId, Deployment, EnvId, EpisodeId, Keys, RobotId, WorkerId};
 use zenoh::Wait;
 use zenoh::key_expr::KeyExpr;
 
@@ -39,6 +39,10 @@ groups = ["lab"]
 listen = ["tcp/127.0.0.1:0"]
 [[operators]]
 id = "ops1"
+[[environments]]
+id = "sim-1"
+[[environments]]
+id = "sim-2"
 "#
     )
 }
@@ -92,6 +96,8 @@ fn every_generated_file_is_a_zenoh_config_with_the_security_settings() {
             "node-ops1.json5",
             "node-r1.json5",
             "node-r2.json5",
+            "node-sim-1.json5",
+            "node-sim-2.json5",
             "node-trainer.json5",
             "node-w1.json5",
             "node-w2.json5",
@@ -133,7 +139,7 @@ fn every_generated_file_is_a_zenoh_config_with_the_security_settings() {
     let subjects: serde_json::Value = serde_json::from_str(&get(&router, "access_control/subjects")).unwrap();
     let cns: Vec<&str> =
         subjects.as_array().unwrap().iter().map(|s| s["cert_common_names"][0].as_str().unwrap()).collect();
-    assert_eq!(cns, ["trainer", "w1", "w2", "r1", "r2", "ops1"], "every node but the router itself");
+    assert_eq!(cns, ["trainer", "w1", "w2", "r1", "r2", "ops1", "sim-1", "sim-2"], "every node but the router itself");
     assert!(subjects.as_array().unwrap().iter().all(|s| s["link_protocols"] == serde_json::json!(["tls"])));
     let robot = g.config("robot-r2.json5");
     assert_eq!(get(&robot, "mode"), "\"router\"");
@@ -212,6 +218,42 @@ fn zenoh_opens_the_generated_router_and_robot_configs_and_enforces_the_rules() {
     let mut anonymous = g.config("node-ops1.json5");
     anonymous.insert_json5("transport/link/tls/enable_mtls", "false").unwrap();
     assert!(open(anonymous, &[("connect/endpoints", &endpoint)]).is_err(), "a client without certificate connected");
+}
+
+#[test]
+fn through_the_generated_router_a_worker_drives_an_environment_server_and_an_operator_cannot() {
+    let port = free_port();
+    let g = Generated::new(port);
+    let _router = open(g.config("router-site.json5"), &[]).expect("the generated router config opens");
+    let endpoint = format!("[\"tls/localhost:{port}\"]");
+    let client = |name: &str| open(g.config(name), &[("connect/endpoints", &endpoint)]);
+    let keys = Keys::new(Deployment::new("lab").unwrap());
+    let act = keys.env_act(&EnvId::new("sim-1").unwrap());
+    let server = client("node-sim-1.json5").expect("the environment server connects");
+    let queryable = server.declare_queryable(act.as_str()).wait().unwrap();
+    let key = act.clone();
+    std::thread::spawn(move || {
+        while let Ok(query) = queryable.recv() {
+            let _ = query.reply(key.as_str(), "stepped").wait();
+        }
+    });
+    let ask = |session: &zenoh::Session| -> Option<String> {
+        let replies = session.get(act.as_str()).timeout(Duration::from_millis(500)).wait().unwrap();
+        replies.recv().ok().and_then(|r| r.result().ok().map(|s| s.payload().try_to_string().unwrap().into_owned()))
+    };
+    // Positive control: the worker's query reaches the server (retried while the queryable's
+    // declaration travels through the router).
+    let worker = client("node-w1.json5").expect("the worker connects");
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    loop {
+        if ask(&worker).as_deref() == Some("stepped") {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "the worker never reached the environment server");
+    }
+    // The route is up, and the operator's query is not let through.
+    let operator = client("node-ops1.json5").expect("the operator connects");
+    assert_eq!(ask(&operator), None, "an operator drove the simulator");
 }
 
 fn policy() -> (AccessPolicy, Keys) {
@@ -386,4 +428,41 @@ fn operators_query_the_daemon_and_read_only() {
     assert!(p.allows("trainer", In, Put, &k.ckpt_latest()));
     assert!(p.allows("trainer", Out, Query, &k.episode_chunk(&r1, &EpisodeId::new("e").unwrap(), 0)));
     assert!(!p.allows("trainer", In, Put, "nf/other/ckpt/latest"));
+}
+
+#[test]
+fn environment_servers_serve_only_their_own_keys_and_workers_and_robots_query_them() {
+    let (p, k) = policy();
+    let (sim1, sim2) = (EnvId::new("sim-1").unwrap(), EnvId::new("sim-2").unwrap());
+    let r1 = RobotId::new("r1").unwrap();
+    for key in [k.env_reset(&sim1), k.env_act(&sim1)] {
+        for (flow, msg) in [(In, DeclareQueryable), (In, Reply), (Out, Query)] {
+            assert!(p.allows("sim-1", flow, msg, &key), "sim-1 {flow:?} {msg:?} {key}");
+        }
+        // The clients: evaluation workers and collecting robots.
+        for client in ["w1", "w2", "r1", "r2"] {
+            for (flow, msg) in [(In, Query), (Out, Reply), (Out, DeclareQueryable)] {
+                assert!(p.allows(client, flow, msg, &key), "{client} {flow:?} {msg:?} {key}");
+            }
+            assert!(!p.allows(client, In, DeclareQueryable, &key), "{client} may pose as sim-1 on {key}");
+        }
+        assert!(!p.allows("ops1", In, Query, &key), "operators do not drive simulators");
+    }
+    // Not another server's keys, and nothing of the training or fleet planes.
+    for (flow, msg, key) in [
+        (In, DeclareQueryable, k.env_reset(&sim2)),
+        (In, Reply, k.env_act(&sim2)),
+        (In, Put, k.status(&r1)),
+        (In, Put, k.ckpt_latest()),
+        (In, Query, k.ckpt_manifest(&CheckpointId::from_sha256(&[0; 32]))),
+        (In, DeclareSubscriber, k.all_status()),
+        (In, LivelinessToken, k.trainer()),
+    ] {
+        assert!(!p.allows("sim-1", flow, msg, &key), "sim-1 may {flow:?} {msg:?} {key}");
+    }
+    assert!(p.allows("sim-2", In, DeclareQueryable, &k.env_act(&sim2)));
+    // An id that is not an environment id is refused when the inventory is read.
+    let bad = inventory_text(7447).replace("id = \"sim-2\"", "id = \"sim*2\"");
+    let err = Inventory::parse(&bad, Path::new("i")).unwrap_err().to_string();
+    assert!(err.contains("environments[1].id"), "{err}");
 }

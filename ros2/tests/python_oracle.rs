@@ -9,6 +9,7 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 
+use navifleet_protocol::testkit::python_has;
 use navifleet_ros2::definitions;
 use navifleet_ros2::msgs::{
     self, Bool, CompressedImage, Cov36, Header, Image, Odometry, Pose, PoseWithCovariance, Quaternion, Time, Twist,
@@ -17,7 +18,6 @@ use navifleet_ros2::msgs::{
 use navifleet_ros2::rmw_zenoh::liveliness::gid_of;
 use navifleet_ros2::rmw_zenoh::{Attachment, Entity, EntityKind, Qos, TopicInfo};
 use navifleet_ros2::typehash::rihs01;
-use navifleet_protocol::testkit::python_has;
 use serde_json::Value;
 
 fn script() -> PathBuf {

@@ -10,7 +10,7 @@ import signal
 import sys
 import threading
 
-from .server import serve_forever, zenoh_config
+from .server import file_config, serve_forever, zenoh_config
 
 
 def load_factory(spec):
@@ -55,7 +55,7 @@ def main(argv=None):
     p.add_argument("--env-id", default=os.environ.get("NAVIFLEET_ENV_ID", "sim-1"),
                    help="the environment id: keys nf/<deployment>/env/<env-id>/{reset,act} (default sim-1)")
     p.add_argument("--deployment", default=os.environ.get("NAVIFLEET_DEPLOYMENT", "dev"))
-    p.add_argument("--mode", choices=["peer", "client"], default="peer")
+    p.add_argument("--mode", choices=["peer", "client"], default=None, help="Zenoh mode (default peer)")
     p.add_argument("--connect", action="append", default=None,
                    help="Zenoh endpoint to connect to, repeatable (default tcp/127.0.0.1:7447, the hub)")
     p.add_argument("--listen", action="append", default=None, help="Zenoh endpoint to listen on (default tcp/127.0.0.1:0)")
@@ -67,6 +67,9 @@ def main(argv=None):
     p.add_argument("--jpeg-quality", type=int, default=90)
     p.add_argument("--image-key", default="image", help="the image in a dict observation (image)")
     p.add_argument("--pose-key", default="pose", help="the (x, y, yaw) pose in info or the observation (pose)")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="a Zenoh config file, e.g. the node-<env-id>.json5 navifleet-ops generates for a deployment "
+                        "with mTLS and access control; --mode, --connect and --listen, when given, replace its values")
     p.add_argument("--episode-log", help="append one JSON line per episode (task, actions, poses, outcome)")
     args = p.parse_args(argv)
 
@@ -78,8 +81,11 @@ def main(argv=None):
     def ready(server):
         print(f"ready {server.reset_key}", flush=True)
 
-    config = zenoh_config(connect=args.connect or ["tcp/127.0.0.1:7447"], listen=args.listen or ["tcp/127.0.0.1:0"],
-                          mode=args.mode)
+    if args.zenoh_config:
+        config = file_config(args.zenoh_config, connect=args.connect, listen=args.listen, mode=args.mode)
+    else:
+        config = zenoh_config(connect=args.connect or ["tcp/127.0.0.1:7447"],
+                              listen=args.listen or ["tcp/127.0.0.1:0"], mode=args.mode or "peer")
     serve_forever(env, deployment=args.deployment, env_id=args.env_id, config=config, stop=stop, ready=ready,
                   control_rate_hz=args.control_hz, max_v=args.max_v, max_w=args.max_w, action=args.action,
                   image_encoding=args.image_encoding, jpeg_quality=args.jpeg_quality, image_key=args.image_key,

@@ -271,6 +271,22 @@ def zenoh_config(connect=("tcp/127.0.0.1:7447",), listen=("tcp/127.0.0.1:0",), m
     return conf
 
 
+def file_config(path, connect=None, listen=None, mode=None):
+    """The Zenoh config in ``path`` (on a deployment with mTLS and access control, the
+    ``node-<env-id>.json5`` that ``navifleet-ops zenoh-config`` generates for an
+    ``[[environments]]`` entry), with only the settings given here replacing the file's."""
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(path))
+    if mode is not None:
+        conf.insert_json5("mode", json.dumps(mode))
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect is not None:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
 def serve_forever(env, *, deployment="dev", env_id="sim-1", config=None, stop=None, ready=None, **service_args):
     """Serves ``env`` until ``stop`` (a ``threading.Event``) is set; calls ``ready(server)`` once
     the queryables are declared."""

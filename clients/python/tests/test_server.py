@@ -144,3 +144,26 @@ class Service(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class ZenohConfigTest(unittest.TestCase):
+    """The session config: a file (as navifleet-ops generates for a secured deployment) with only
+    the settings given on the command line replaced."""
+
+    def test_a_config_file_keeps_its_values_unless_replaced(self):
+        try:
+            import zenoh  # noqa: F401
+        except ImportError:
+            self.skipTest("eclipse-zenoh is not installed")
+        from navifleet_env.server import file_config
+
+        with tempfile.TemporaryDirectory() as d:
+            path = os.path.join(d, "node-sim-1.json5")
+            with open(path, "w") as f:
+                f.write('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:17447"] } }')
+            kept = file_config(path)
+            self.assertEqual(json.loads(kept.get_json("mode")), "client")
+            self.assertEqual(json.loads(kept.get_json("connect/endpoints")), ["tcp/127.0.0.1:17447"])
+            replaced = file_config(path, connect=["tcp/127.0.0.1:7447"])
+            self.assertEqual(json.loads(replaced.get_json("connect/endpoints")), ["tcp/127.0.0.1:7447"])
+            self.assertEqual(json.loads(replaced.get_json("mode")), "client")

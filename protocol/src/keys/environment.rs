@@ -29,6 +29,16 @@ impl Keys {
     pub fn env_act(&self, env: &EnvId) -> String {
         self.fill(&ENV_ACT, &[env.as_str()])
     }
+    /// `nf/<d>/env/*/reset`: every environment server's reset (an ACL grant to clients).
+    pub fn all_env_resets(&self) -> String {
+        self.wildcard(&ENV_RESET)
+    }
+
+    /// `nf/<d>/env/*/act`: every environment server's act.
+    pub fn all_env_acts(&self) -> String {
+        self.wildcard(&ENV_ACT)
+    }
+
     /// Parses [`Keys::env_act`].
     pub fn parse_env_act(&self, key: &str) -> Result<EnvId> {
         let [e] = self.split(&ENV_ACT, key)?;
@@ -55,5 +65,7 @@ mod tests {
         assert!(k.parse_env_act("nf/lab-1/env/a*b/act").is_err());
         assert!(k.parse_env_act("nf/lab-2/env/sim-1/act").is_err());
         assert!(k.parse_env_reset("nf/lab-1/env/sim-1/reset/x").is_err());
+        assert_eq!(k.all_env_resets(), "nf/lab-1/env/*/reset");
+        assert_eq!(k.all_env_acts(), "nf/lab-1/env/*/act");
     }
 }
