@@ -8,7 +8,9 @@ independent of navifleet's simulator.
 straight route from the start pose, `route_m` metres ahead, with a node every `node_spacing_m`
 rendered at its pose; an episode succeeds within `goal_radius_m` of the goal and is truncated
 after `max_steps` steps. The reset's options choose the task: `scene` and `world_seed` the wall
-palette, `seed` the start pose.
+palette, `seed` the start pose. With `action="waypoint"` (serve it with `--action waypoint`) a
+step takes the waypoint (x forward, y left, metres) and the room's own controller turns it into
+the period's (v, ω): a robot that tracks waypoints itself.
 
     python -m navifleet_env --env tests-py/gym_corridor.py:make_env --env-id corridor
 """
@@ -25,7 +27,7 @@ class RoomEnv(gymnasium.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, width=64, height=48, room=(12.0, 10.0), control_hz=4.0, max_v=0.3, max_w=0.4,
-                 max_steps=40, fov_deg=90.0):
+                 max_steps=40, fov_deg=90.0, action="velocity"):
         self.w, self.h = int(width), int(height)
         self.room = (float(room[0]), float(room[1]))
         self.dt = 1.0 / float(control_hz)
@@ -34,8 +36,14 @@ class RoomEnv(gymnasium.Env):
         self.fov = math.radians(fov_deg)
         self.observation_space = gymnasium.spaces.Dict(
             {"image": gymnasium.spaces.Box(0, 255, (self.h, self.w, 3), np.uint8)})
-        self.action_space = gymnasium.spaces.Box(np.array([0.0, -self.max_w], np.float32),
-                                                 np.array([self.max_v, self.max_w], np.float32))
+        if action not in ("velocity", "waypoint"):
+            raise ValueError(f"action {action!r}: velocity or waypoint")
+        self.action = action
+        if action == "velocity":
+            self.action_space = gymnasium.spaces.Box(np.array([0.0, -self.max_w], np.float32),
+                                                     np.array([self.max_v, self.max_w], np.float32))
+        else:
+            self.action_space = gymnasium.spaces.Box(-10.0, 10.0, (2,), np.float32)
         self.palette = np.zeros((4, 3))
         self.pose = np.zeros(3)
         self.steps = 0
@@ -80,9 +88,19 @@ class RoomEnv(gymnasium.Env):
         self.steps = 0
         return self._obs(), self._info()
 
+    def track(self, waypoint):
+        """The (v, ω) that heads for `waypoint` (robot frame) within one period: turn towards it,
+        drive its distance, slower the more it is off to the side, never backwards."""
+        x, y = float(waypoint[0]), float(waypoint[1])
+        bearing = math.atan2(y, x)
+        w = bearing / self.dt
+        v = math.hypot(x, y) / self.dt * max(0.0, math.cos(bearing))
+        return v, w
+
     def step(self, action):
-        v = float(np.clip(action[0], 0.0, self.max_v))
-        w = float(np.clip(action[1], -self.max_w, self.max_w))
+        v, w = self.track(action) if self.action == "waypoint" else (action[0], action[1])
+        v = float(np.clip(v, 0.0, self.max_v))
+        w = float(np.clip(w, -self.max_w, self.max_w))
         x, y, yaw = self.pose
         mid = yaw + w * self.dt / 2
         nx, ny = x + v * self.dt * math.cos(mid), y + v * self.dt * math.sin(mid)

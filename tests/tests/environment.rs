@@ -9,7 +9,9 @@
 //! * `navifleet-worker serve --eval-environment zenoh`, evaluating a signed checkpoint that the
 //!   trainer side (in this process: checkpoint server + the trainer's eval scheduler) sends it;
 //! * `navifleet-agent run --environment zenoh`, collecting an episode with the desired
-//!   checkpoint, recording it and uploading it to the trainer's episode ingest (in this process).
+//!   checkpoint, recording it and uploading it to the trainer's episode ingest (in this process);
+//!   twice, once with velocity commands and once against a second server of the same room that
+//!   takes waypoints (`--action waypoint`) and tracks them with its own controller.
 //!
 //! What each side saw is compared with what the simulator logged: the tasks, the step counts,
 //! the poses (the evaluation's trace, the recorded odometry) and the commands (the recorded
@@ -43,6 +45,8 @@ use navifleet_trainer::ingest::{EpisodeIngest, IngestConfig, IngestIndex};
 use serde_json::Value;
 
 const ENV_ID: &str = "corridor";
+/// The same room served with waypoint actions (its own controller tracks them).
+const WAYPOINT_ENV_ID: &str = "corridor-wp";
 const STEPS: u32 = 6;
 
 /// The Python environment server, ready; SIGTERM on `finish`, SIGKILL on drop.
@@ -52,15 +56,18 @@ struct Simulator {
 }
 
 impl Simulator {
-    fn start(dir: &Path, deployment: &str, endpoint: &str) -> Simulator {
+    /// Serves `tests-py/gym_corridor.py` as `env_id`, with `extra` flags.
+    fn start(dir: &Path, deployment: &str, endpoint: &str, env_id: &str, extra: &[&str]) -> Simulator {
         let root = repo_root();
-        let log = dir.join("episodes.jsonl");
-        let stderr = std::fs::File::create(dir.join("simulator.log")).unwrap();
+        let log = dir.join(format!("episodes-{env_id}.jsonl"));
+        let stderr = std::fs::File::create(dir.join(format!("simulator-{env_id}.log"))).unwrap();
         let mut child = Command::new("python3")
             .args(["-m", "navifleet_env", "--env"])
             .arg(format!("{}:make_env", root.join("tests-py/gym_corridor.py").display()))
-            .args(["--env-id", ENV_ID, "--deployment", deployment, "--connect", endpoint])
-            .args(["--listen", "tcp/127.0.0.1:0", "--image-encoding", "jpeg", "--episode-log"])
+            .args(["--env-id", env_id, "--deployment", deployment, "--connect", endpoint])
+            .args(["--listen", "tcp/127.0.0.1:0", "--image-encoding", "jpeg"])
+            .args(extra)
+            .arg("--episode-log")
             .arg(&log)
             .env("PYTHONPATH", root.join("clients/python"))
             .stdout(Stdio::piped())
@@ -69,7 +76,7 @@ impl Simulator {
             .expect("python3 starts");
         let mut line = String::new();
         BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-        let log_text = || std::fs::read_to_string(dir.join("simulator.log")).unwrap_or_default();
+        let log_text = || std::fs::read_to_string(dir.join(format!("simulator-{env_id}.log"))).unwrap_or_default();
         assert!(line.starts_with("ready nf/"), "the simulator did not start: {line:?}\n{}", log_text());
         Simulator { child, log }
     }
@@ -176,7 +183,14 @@ async fn a_gymnasium_simulator_serves_distributed_evaluation_and_fleet_collectio
     let (worker_bin, agent_bin) = (binary("navifleet-worker"), binary("navifleet-agent"));
     assert!(worker_bin.exists() && agent_bin.exists());
 
-    let sim = Simulator::start(dir, &d, &net.endpoint);
+    let sim = Simulator::start(dir, &d, &net.endpoint, ENV_ID, &[]);
+    let waypoint_sim = Simulator::start(
+        dir,
+        &d,
+        &net.endpoint,
+        WAYPOINT_ENV_ID,
+        &["--action", "waypoint", "--env-arg", "action=waypoint"],
+    );
 
     // ---- (a) distributed evaluation on the simulator ------------------------------------------
     std::fs::create_dir_all(dir.join("no-data")).unwrap();
@@ -233,58 +247,63 @@ async fn a_gymnasium_simulator_serves_distributed_evaluation_and_fleet_collectio
     let ingest_dir = dir.join("ingest");
     let ingest_cfg = IngestConfig { dir: ingest_dir.clone(), chunk_timeout_ms: 2000, ..IngestConfig::default() };
     let ingest = ztimeout!(EpisodeIngest::start(&net.hub, keys.clone(), ingest_cfg)).unwrap();
-    let robot = RobotId::new("r1").unwrap();
-    let desired = ztimeout!(DesiredPublisher::declare(&net.hub, &keys, &robot)).unwrap();
-    let want = FleetDesired {
-        robot: robot.clone(),
-        seq: 1,
-        checkpoint: checkpoint.clone(),
-        rollout: RolloutId::new("ro1").unwrap(),
-        stage: RolloutStage::Canary,
-        swap: SwapPolicy::BetweenEpisodes,
-    };
-    desired.put(&want).await.unwrap();
-    let agent_toml = dir.join("agent.toml");
-    std::fs::write(
-        &agent_toml,
-        format!(
-            "[agent]\nshutdown_upload_grace_ms = 30000\n[control]\nmax_steps = {STEPS}\nlatency_budget_ms = 30000\n\
-             [sampler]\nk = 2\ncandidates = 2\nradius = 1\n[status]\ninterval_ms = 200\n[upload]\noffer_interval_ms = 200\n\
-             [environment]\nkind = \"zenoh\"\n[environment.zenoh]\nscenes = [\"hall\"]\nworld_seeds = [3]\n\
-             first_seed = 7\nseeds = 1\n"
-        ),
-    )
-    .unwrap();
-    let agent_dir = dir.join("robot");
-    let mut args: Vec<String> = vec!["run".into(), "--config".into(), agent_toml.display().to_string()];
-    for (flag, value) in [
-        ("--robot", "r1".to_string()),
-        ("--trusted-key", public.display().to_string()),
-        ("--cache-dir", agent_dir.join("cache").display().to_string()),
-        ("--state-file", agent_dir.join("state.json").display().to_string()),
-        ("--spool-dir", agent_dir.join("spool").display().to_string()),
-        ("--env-id", ENV_ID.to_string()),
-        ("--episodes", "1".to_string()),
-        ("--deployment", d.clone()),
-        ("--connect", net.endpoint.clone()),
-        ("--listen", "tcp/127.0.0.1:0".to_string()),
-    ] {
-        args.extend([flag.to_string(), value]);
+    // Two robots: r1 sends velocity commands, r2 waypoints to the room that tracks them itself.
+    for (robot, env_id, action) in [("r1", ENV_ID, "velocity"), ("r2", WAYPOINT_ENV_ID, "waypoint")] {
+        let robot = RobotId::new(robot).unwrap();
+        let desired = ztimeout!(DesiredPublisher::declare(&net.hub, &keys, &robot)).unwrap();
+        let want = FleetDesired {
+            robot: robot.clone(),
+            seq: 1,
+            checkpoint: checkpoint.clone(),
+            rollout: RolloutId::new("ro1").unwrap(),
+            stage: RolloutStage::Canary,
+            swap: SwapPolicy::BetweenEpisodes,
+        };
+        desired.put(&want).await.unwrap();
+        let agent_toml = dir.join(format!("agent-{robot}.toml"));
+        std::fs::write(
+            &agent_toml,
+            format!(
+                "[agent]\nshutdown_upload_grace_ms = 30000\n[control]\nmax_steps = {STEPS}\nlatency_budget_ms = 30000\n\
+                 [sampler]\nk = 2\ncandidates = 2\nradius = 1\n[status]\ninterval_ms = 200\n[upload]\noffer_interval_ms = 200\n\
+                 [environment]\nkind = \"zenoh\"\n[environment.zenoh]\naction = \"{action}\"\nscenes = [\"hall\"]\n\
+                 world_seeds = [3]\nfirst_seed = 7\nseeds = 1\n"
+            ),
+        )
+        .unwrap();
+        let agent_dir = dir.join(format!("robot-{robot}"));
+        let mut args: Vec<String> = vec!["run".into(), "--config".into(), agent_toml.display().to_string()];
+        for (flag, value) in [
+            ("--robot", robot.to_string()),
+            ("--trusted-key", public.display().to_string()),
+            ("--cache-dir", agent_dir.join("cache").display().to_string()),
+            ("--state-file", agent_dir.join("state.json").display().to_string()),
+            ("--spool-dir", agent_dir.join("spool").display().to_string()),
+            ("--env-id", env_id.to_string()),
+            ("--episodes", "1".to_string()),
+            ("--deployment", d.clone()),
+            ("--connect", net.endpoint.clone()),
+            ("--listen", "tcp/127.0.0.1:0".to_string()),
+        ] {
+            args.extend([flag.to_string(), value]);
+        }
+        let name = format!("agent-{robot}");
+        let mut agent = Proc::spawn(&name, &agent_bin, &args, dir);
+        let status = tokio::task::spawn_blocking(move || {
+            let status = agent.wait_timeout(Duration::from_secs(150));
+            (status, agent)
+        })
+        .await
+        .unwrap();
+        let (status, agent) = status;
+        let status = status.unwrap_or_else(|| panic!("{name} did not finish:\n{}", agent.log_tail(30)));
+        assert!(status.success(), "{name} failed:\n{}", agent.log_tail(30));
+        let log = std::fs::read_to_string(dir.join(format!("{name}.log"))).unwrap();
+        assert!(log.contains("1 episodes") && log.contains("1 recorded"), "{}", agent.log_tail(10));
     }
-    let mut agent = Proc::spawn("agent", &agent_bin, &args, dir);
-    let status = tokio::task::spawn_blocking(move || {
-        let status = agent.wait_timeout(Duration::from_secs(150));
-        (status, agent)
-    })
-    .await
-    .unwrap();
-    let (status, agent) = status;
-    let status = status.unwrap_or_else(|| panic!("the agent did not finish:\n{}", agent.log_tail(30)));
-    assert!(status.success(), "the agent failed:\n{}", agent.log_tail(30));
-    let log = std::fs::read_to_string(dir.join("agent.log")).unwrap();
-    assert!(log.contains("1 episodes") && log.contains("1 recorded"), "{}", agent.log_tail(10));
 
     let episodes = sim.finish();
+    let waypoint_episodes = waypoint_sim.finish();
 
     // What the evaluation reported is what the simulator did.
     for (eval, episode, world, seed) in [(1, 0, 1, 0), (1, 1, 2, 1), (2, 0, 1, 5)] {
@@ -314,18 +333,22 @@ async fn a_gymnasium_simulator_serves_distributed_evaluation_and_fleet_collectio
     assert!(oracle.localization.ticks >= 1 && oracle.localization.max_abs_nodes == 0, "{oracle:?}");
 
     // The agent's episode: uploaded, ingested, and recorded exactly as the simulator ran it.
-    testkit::within(Duration::from_secs(30), "the agent's episode is ingested", async {
-        while IngestIndex::load(&ingest_dir).unwrap().is_empty() {
+    testkit::within(Duration::from_secs(30), "the agents' episodes are ingested", async {
+        while IngestIndex::load(&ingest_dir).unwrap().len() < 2 {
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
     })
     .await;
     let index = IngestIndex::load(&ingest_dir).unwrap();
-    assert_eq!(index.len(), 1);
-    let ingested = &index[0];
-    assert_eq!((&ingested.robot, ingested.checkpoint.as_ref()), (&robot, Some(&checkpoint)));
+    assert_eq!(index.len(), 2);
+    let of = |robot: &str| {
+        let robot = RobotId::new(robot).unwrap();
+        let entry = index.iter().find(|e| e.robot == robot).unwrap_or_else(|| panic!("no episode of {robot}"));
+        assert_eq!(entry.checkpoint.as_ref(), Some(&checkpoint));
+        EpisodeReader::open(&entry.path).unwrap()
+    };
     let e = logged(&episodes, 3, 7);
-    let reader = EpisodeReader::open(&ingested.path).unwrap();
+    let reader = of("r1");
     let meta = reader.meta();
     assert_eq!(meta.world_id.as_deref(), Some("room-hall-w3-basic"));
     assert_eq!(meta.extra.get("environment").map(String::as_str), Some("zenoh"));
@@ -342,6 +365,28 @@ async fn a_gymnasium_simulator_serves_distributed_evaluation_and_fleet_collectio
         let cmd = frame.cmd.unwrap();
         assert_eq!((cmd.linear_x, cmd.angular_z), (f(&actions[i][1]), f(&actions[i][2])), "tick {i}");
     }
+    // The waypoint robot: every tick sent the waypoint the policy followed (one of the recorded
+    // chunk's), and the room's own controller drove it.
+    let e = logged(&waypoint_episodes, 3, 7);
+    let reader = of("r2");
+    assert_eq!(reader.meta().extra.get("env.id").map(String::as_str), Some(WAYPOINT_ENV_ID));
+    let frames = reader.frames();
+    let (actions, poses) = (e["actions"].as_array().unwrap(), e["poses"].as_array().unwrap());
+    assert_eq!(frames.len(), actions.len(), "one recorded tick per simulator step");
+    assert_eq!(frames.len() as u32, STEPS);
+    let mut moved = false;
+    for (i, (frame, a)) in frames.iter().zip(actions).enumerate() {
+        assert_eq!(a[0], "waypoint", "tick {i}: {a}");
+        let sent = [f(&a[1]), f(&a[2])];
+        let chunk = &frame.policy.as_ref().unwrap().waypoints;
+        assert!(
+            chunk.iter().any(|w| (f64::from(w[0]) - sent[0]).abs() < 1e-6 && (f64::from(w[1]) - sent[1]).abs() < 1e-6),
+            "tick {i}: sent {sent:?}, not in the followed chunk {chunk:?}"
+        );
+        assert_eq!((frame.odom.x, frame.odom.y), (f(&poses[i][0]), f(&poses[i][1])), "tick {i}");
+        moved |= (f(&poses[i + 1][0]) - f(&poses[i][0])).hypot(f(&poses[i + 1][1]) - f(&poses[i][1])) > 1e-6;
+    }
+    assert!(moved, "the room's controller never moved the robot on the sent waypoints");
     ztimeout!(ingest.shutdown());
     let elapsed = started.elapsed();
     eprintln!("environment protocol end to end: {elapsed:.1?}");
