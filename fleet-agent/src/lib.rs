@@ -50,6 +50,7 @@ pub mod simenv;
 pub mod slots;
 pub mod spool;
 pub mod status;
+pub mod task_cycle;
 pub mod upload;
 pub mod zenohenv;
 

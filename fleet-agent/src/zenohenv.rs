@@ -31,9 +31,7 @@ use crate::environment::{
     Applied, EndReason, EnvInfo, Environment, EpisodeOutcome, EpisodeStart, MapNode, Observation, Odometry, Termination,
 };
 use crate::error::{AgentError, Result};
-
-/// Most (scene, world, task, seed) combinations one cycle may hold.
-pub const MAX_COMBINATIONS: u64 = 1_000_000;
+use crate::task_cycle::TaskCycle;
 
 /// `[environment.zenoh]`: which environment server to drive, with which tasks.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -116,9 +114,7 @@ impl ZenohEnvConfig {
             EnvError::Config { field, reason } => AgentError::config(format!("{p}.{field}"), reason),
             other => AgentError::config(p, other.to_string()),
         })?;
-        if self.scenes.is_empty() || self.world_seeds.is_empty() || self.tasks.is_empty() || self.seeds == 0 {
-            return Err(AgentError::config(p, "needs at least one scene, world seed, task and seed"));
-        }
+        self.cycle().validate(p)?;
         for (field, names) in [("scenes", &self.scenes), ("tasks", &self.tasks)] {
             if let Some(n) = names.iter().find(|n| n.is_empty() || n.len() > MAX_NAME_LEN) {
                 return Err(AgentError::config(
@@ -127,32 +123,28 @@ impl ZenohEnvConfig {
                 ));
             }
         }
-        let combos = (self.scenes.len() as u64)
-            .saturating_mul(self.world_seeds.len() as u64)
-            .saturating_mul(self.tasks.len() as u64)
-            .saturating_mul(self.seeds);
-        if combos > MAX_COMBINATIONS {
-            return Err(AgentError::config(p, format!("{combos} combinations, at most {MAX_COMBINATIONS}")));
-        }
-        if self.first_seed.checked_add(self.seeds).is_none() {
-            return Err(AgentError::config(format!("{p}.seeds"), "first_seed + seeds overflows"));
-        }
         Ok(())
     }
 
-    /// The task of combination `n` of the cycle (scenes outermost, seeds innermost).
-    fn task(&self, n: u64) -> EnvTask {
-        let seeds = self.seeds;
-        let tasks = self.tasks.len() as u64;
-        let worlds = self.world_seeds.len() as u64;
-        let total = seeds * tasks * worlds * self.scenes.len() as u64;
-        let n = n % total;
-        EnvTask {
-            scene: self.scenes[(n / (seeds * tasks * worlds)) as usize].clone(),
-            world_seed: self.world_seeds[((n / (seeds * tasks)) % worlds) as usize],
-            task: self.tasks[((n / seeds) % tasks) as usize].clone(),
-            seed: self.first_seed + n % seeds,
+    /// The task lists as the cycle of episodes the agent runs.
+    fn cycle(&self) -> TaskCycle<'_> {
+        TaskCycle {
+            scenes: &self.scenes,
+            world_seeds: &self.world_seeds,
+            tasks: &self.tasks,
+            first_seed: self.first_seed,
+            seeds: self.seeds,
         }
+    }
+
+    /// The task of combination `n` of the cycle; `None` for a config that fails validation.
+    fn task(&self, n: u64) -> Option<EnvTask> {
+        self.cycle().nth(n).map(|t| EnvTask {
+            scene: t.scene.to_owned(),
+            world_seed: t.world_seed,
+            task: t.task.to_owned(),
+            seed: t.seed,
+        })
     }
 }
 
@@ -340,7 +332,8 @@ impl Environment for ZenohEnvironment {
             return Ok(None);
         }
         self.waiting_logged = false;
-        let task = self.cfg.task(self.next);
+        let task =
+            self.cfg.task(self.next).ok_or_else(|| AgentError::config("environment.zenoh", "no tasks to run"))?;
         self.start(task)
     }
 
@@ -418,7 +411,7 @@ mod tests {
         };
         cfg.validate().unwrap();
         let got: Vec<(String, u64, u64)> =
-            (0..9).map(|n| cfg.task(n)).map(|t| (t.scene, t.world_seed, t.seed)).collect();
+            (0..9).map(|n| cfg.task(n).unwrap()).map(|t| (t.scene, t.world_seed, t.seed)).collect();
         let want = [("a", 7, 10), ("a", 7, 11), ("a", 8, 10), ("a", 8, 11), ("b", 7, 10), ("b", 7, 11), ("b", 8, 10)];
         for (g, w) in got.iter().zip(want) {
             assert_eq!((g.0.as_str(), g.1, g.2), w);

@@ -34,6 +34,7 @@ use crate::environment::{
     Applied, EndReason, EnvInfo, Environment, EpisodeOutcome, EpisodeStart, MapNode, Observation, Odometry, Termination,
 };
 use crate::error::{AgentError, Result};
+use crate::task_cycle::TaskCycle;
 use operator::{OperatorConfig, SimOperator};
 
 /// `[environment.sim]`: which simulated episodes to run and how.
@@ -78,9 +79,6 @@ impl Default for SimEnvConfig {
     }
 }
 
-/// Most (scene, world, task, seed) combinations one cycle may hold.
-pub const MAX_COMBINATIONS: u64 = 1_000_000;
-
 impl SimEnvConfig {
     /// Names the first bad field.
     pub fn validate(&self) -> Result<()> {
@@ -92,20 +90,19 @@ impl SimEnvConfig {
         for t in &self.tasks {
             parse_task(t).map_err(|r| AgentError::config(format!("{p}.tasks"), r))?;
         }
-        if self.scenes.is_empty() || self.world_seeds.is_empty() || self.tasks.is_empty() || self.seeds == 0 {
-            return Err(AgentError::config(p, "needs at least one scene, world seed, task and seed"));
-        }
-        let combos = (self.scenes.len() as u64)
-            .saturating_mul(self.world_seeds.len() as u64)
-            .saturating_mul(self.tasks.len() as u64)
-            .saturating_mul(self.seeds);
-        if combos > MAX_COMBINATIONS {
-            return Err(AgentError::config(p, format!("{combos} combinations, at most {MAX_COMBINATIONS}")));
-        }
-        if self.first_seed.checked_add(self.seeds).is_none() {
-            return Err(AgentError::config(format!("{p}.seeds"), "first_seed + seeds overflows"));
-        }
+        self.cycle().validate(p)?;
         self.operator.validate(&format!("{p}.operator"))
+    }
+
+    /// The task lists as the cycle of episodes the agent runs.
+    pub fn cycle(&self) -> TaskCycle<'_> {
+        TaskCycle {
+            scenes: &self.scenes,
+            world_seeds: &self.world_seeds,
+            tasks: &self.tasks,
+            first_seed: self.first_seed,
+            seeds: self.seeds,
+        }
     }
 
     /// The simulator config: the file (or defaults) with the camera set to `image_size`.
@@ -220,18 +217,15 @@ impl SimEnvironment {
                 ),
             ));
         }
-        let mut cycle = Vec::new();
-        for scene in &cfg.scenes {
-            for &world_seed in &cfg.world_seeds {
-                for task in &cfg.tasks {
-                    for seed in cfg.first_seed..cfg.first_seed + cfg.seeds {
-                        let scene = parse_scene(scene).map_err(|r| AgentError::config("environment.sim.scenes", r))?;
-                        let task = parse_task(task).map_err(|r| AgentError::config("environment.sim.tasks", r))?;
-                        cycle.push(SimEpisode { scene, world_seed, task, seed });
-                    }
-                }
-            }
-        }
+        let tasks = cfg.cycle();
+        let cycle = (0..tasks.len())
+            .filter_map(|n| tasks.nth(n))
+            .map(|t| {
+                let scene = parse_scene(t.scene).map_err(|r| AgentError::config("environment.sim.scenes", r))?;
+                let task = parse_task(t.task).map_err(|r| AgentError::config("environment.sim.tasks", r))?;
+                Ok(SimEpisode { scene, world_seed: t.world_seed, task, seed: t.seed })
+            })
+            .collect::<Result<Vec<_>>>()?;
         let renderer = Renderer::new(&sim.camera)?;
         let frame = vec![0; sim.camera.frame_len()];
         Ok(Self { sim, cfg: cfg.clone(), cycle, next: 0, sampler: None, renderer, frame, running: None })
