@@ -19,6 +19,8 @@
 //!   recover.rs          recover(): rebuild a cut-off file from its complete chunks
 //! transform.rs        reference image transform: 4:3 centre crop, bicubic resize, CHW
 //! resize.rs           Pillow-exact bicubic resampling (8-bit RGB)
+//! camera.rs           FrameTransform: camera frames → model inputs (+ the recorded JPEG), for
+//!                     the agent and the evaluation worker alike
 //! actions.rs          action geometry (robot frame, direction class) and normalisation
 //! sample.rs           SampleConfig, Sample, plan(): one sample exactly as the reference
 //! index.rs            DatasetIndex: samples and goal frames over episodes, no images
@@ -42,6 +44,7 @@
 
 pub mod actions;
 mod cache;
+pub mod camera;
 mod dataset;
 #[cfg(feature = "wire")]
 pub mod env_image;

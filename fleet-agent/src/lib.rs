@@ -20,7 +20,6 @@
 //! | [`loader`] | fetch → verify → load → probe jobs for the slots |
 //! | [`status`] | `FleetStatus`: what it says and when it is published |
 //! | [`persist`] | the active checkpoint across restarts (atomic state file) |
-//! | [`frames`] | camera frames → model inputs, like training frames |
 //! | [`latency`] | the p50 / p99 window |
 //! | [`recorder`] | episodes into the spool with provenance |
 //! | [`spool`] | the durable episode outbox |
@@ -39,7 +38,6 @@ pub mod config;
 pub mod control;
 pub mod environment;
 pub mod error;
-pub mod frames;
 pub mod latency;
 pub mod loader;
 pub mod persist;

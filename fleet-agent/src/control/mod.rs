@@ -33,11 +33,11 @@ use rand::rngs::StdRng;
 use crate::config::AgentConfig;
 use crate::environment::{EndReason, Environment, EpisodeOutcome, EpisodeStart};
 use crate::error::{AgentError, Result};
-use crate::frames::FrameTransform;
 use crate::latency::LatencyWindow;
 use crate::pilot::{Navigate, Pilot};
 use crate::recorder::{EpisodeContext, EpisodeRecorder, NotRecorded, Recorder, TickRecord, unix_ms};
 use crate::slots::{Action, Event, Slots};
+use navifleet_dataset::camera::FrameTransform;
 use tick::{TickLimits, run_tick};
 
 /// What a model slot holds.
@@ -232,7 +232,7 @@ fn model_map(start: &EpisodeStart, size: ImageSize, jpeg: Option<u8>) -> Result<
     let nodes = start.nodes[..=last]
         .iter()
         .map(|n| t.apply(&n.image, start.width, start.height))
-        .collect::<Result<Vec<_>>>()?;
+        .collect::<navifleet_dataset::Result<Vec<_>>>()?;
     Ok(ModelMap { size, nodes })
 }
 

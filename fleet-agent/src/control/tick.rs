@@ -14,8 +14,8 @@ use std::time::{Duration, Instant};
 use navifleet_policy::navigate::{NavStep, VelocityCommand};
 use rand::rngs::StdRng;
 
-use crate::frames::{FrameTransform, PreparedFrame};
 use crate::pilot::Navigate;
+use navifleet_dataset::camera::{FrameTransform, PreparedFrame};
 
 /// The limits a tick is judged by.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -32,7 +32,7 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 
 use super::diagnosis::{Ending, classify, localization_stats, true_closest_node};
-use super::frames::FrameTransform;
+use navifleet_dataset::camera::FrameTransform;
 
 /// The job-level settings every episode of a job shares, plus who runs it.
 #[derive(Debug, Clone, PartialEq)]

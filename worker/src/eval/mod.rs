@@ -5,7 +5,6 @@
 //! | `mod.rs` | `eval-local`: flags, the loop over seeds with a progress bar, JSONL output, the report |
 //! | [`episode`] | [`run_episode`]: one [`EvalEpisodeSpec`] → one [`EvalResult`], no networking; the oracles |
 //! | [`diagnosis`] | localisation error against the exact pose, the episode's failure class |
-//! | [`frames`] | camera frames → model inputs with the training transform |
 //! | [`remote`] | [`remote::run_remote_episode`]: the same episode against an environment server (`--eval-environment zenoh`) |
 //! | [`net`] | the job loop inside `serve`: eval token, jobs, verified checkpoint fetch, results |
 //!
@@ -15,7 +14,6 @@
 
 pub mod diagnosis;
 pub mod episode;
-mod frames;
 pub mod net;
 pub mod remote;
 

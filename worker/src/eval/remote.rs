@@ -26,7 +26,7 @@ use navifleet_sim::{Controller, Observation, Point, Pose2};
 
 use super::diagnosis::{Ending, classify, localization_stats};
 use super::episode::{Drive, EpisodeParams, NavController, blank_result, navigator_config, one_line, subsample};
-use super::frames::FrameTransform;
+use navifleet_dataset::camera::FrameTransform;
 
 /// Control steps an episode is given at most when the job sets no cap (the server is expected
 /// to end its episodes itself; this only bounds one that never does).

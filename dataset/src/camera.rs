@@ -1,24 +1,20 @@
-//! Camera frames → model inputs, exactly as training frames are made, plus the JPEG the episode
-//! file records.
+//! Camera frames → model inputs, exactly as training frames are made, plus the JPEG an episode
+//! file records: the one transform that keeps evaluation (`navifleet-worker`'s episodes) and
+//! deployment (`navifleet-agent`'s control loop) consistent with training.
 //!
 //! Training frames go `camera (RGB8) → JPEG in the episode file → decode →
-//! navifleet_dataset::transform::resize_and_aspect_crop (4:3 centre crop, Pillow bicubic to the
-//! model size)`. The agent runs the same dataset function. With `jpeg_quality` set (default 90,
-//! what `navifleet-worker synth` records), the model sees the frame after the same JPEG round
-//! trip as its training data; when the recording uses the same quality the recorded JPEG *is*
-//! the one decoded, so a tick costs one encode and one decode. With `jpeg_quality = None` the
-//! crop and resize run on the raw pixels.
-//!
-//! This is the worker's evaluation transform (`worker/src/eval/frames.rs`), re-implemented here
-//! because the agent must not depend on the worker; the lossless path wraps the pixels in an
-//! `image::RgbImage` directly instead of the worker's PNG carrier.
+//! [`resize_and_aspect_crop`] (4:3 centre crop, Pillow bicubic to the model size)`. With
+//! `jpeg_quality` set (90 is what `navifleet-worker synth` records), the model sees the frame
+//! after the same JPEG round trip as its training data; when a recording uses the same quality,
+//! the recorded JPEG *is* the one decoded, so a tick costs one encode and one decode. With
+//! `jpeg_quality = None` the crop and resize run on the raw pixels.
 
 use image::RgbImage;
-use navifleet_dataset::ReadLimits;
-use navifleet_dataset::image_io::{PixelLayout, decode_rgb, encode_jpeg};
-use navifleet_dataset::transform::{ImageSize, resize_and_aspect_crop};
 
-use crate::error::{AgentError, Result};
+use crate::error::{Error, Result};
+use crate::image_io::{PixelLayout, decode_rgb, encode_jpeg};
+use crate::limits::ReadLimits;
+use crate::transform::{ImageSize, resize_and_aspect_crop};
 
 /// A frame ready for one tick: the model input and, when recording, the JPEG to store.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -49,10 +45,10 @@ impl FrameTransform {
     pub fn prepare(&self, frame: &[u8], width: u32, height: u32, record_quality: Option<u8>) -> Result<PreparedFrame> {
         let want = width as usize * height as usize * 3;
         if frame.len() != want || want == 0 {
-            return Err(AgentError::environment(format!(
-                "camera frame has {} bytes, {width}x{height} RGB needs {want}",
-                frame.len()
-            )));
+            return Err(Error::Image {
+                context: format!("{width}x{height} camera frame"),
+                reason: format!("has {} bytes, RGB8 needs {want}", frame.len()),
+            });
         }
         let jpeg = match record_quality {
             Some(q) => Some(encode_jpeg(frame, width, height, PixelLayout::Rgb8, q)?),
@@ -70,12 +66,17 @@ impl FrameTransform {
                 };
                 decode_rgb(carrier, &ReadLimits::default(), &|| format!("{width}x{height} camera frame"))?
             }
-            None => RgbImage::from_raw(width, height, frame.to_vec())
-                .ok_or_else(|| AgentError::environment(format!("{width}x{height} frame does not fit its bytes")))?,
+            None => RgbImage::from_raw(width, height, frame.to_vec()).ok_or_else(|| Error::Image {
+                context: format!("{width}x{height} camera frame"),
+                reason: "does not fit its bytes".into(),
+            })?,
         };
         let model_input = resize_and_aspect_crop(&rgb, self.size).into_raw();
         if model_input.len() != self.size.chw_len() {
-            return Err(AgentError::environment(format!("the frame transform produced {} bytes", model_input.len())));
+            return Err(Error::Image {
+                context: format!("{width}x{height} camera frame"),
+                reason: format!("the transform produced {} bytes, not {}", model_input.len(), self.size.chw_len()),
+            });
         }
         Ok(PreparedFrame { model_input, jpeg })
     }
@@ -115,6 +116,14 @@ mod tests {
         assert_eq!(q50.model_input, p.model_input);
         assert_ne!(q50.jpeg.unwrap(), jpeg);
         assert!(t.prepare(&frame, 40, 30, None).unwrap().jpeg.is_none());
+    }
+
+    #[test]
+    fn the_jpeg_path_is_close_to_the_frame() {
+        let size = ImageSize { width: 32, height: 24 };
+        let frame = vec![120u8; 40 * 30 * 3];
+        let out = FrameTransform { size, jpeg_quality: Some(90) }.apply(&frame, 40, 30).unwrap();
+        assert!(out.iter().all(|v| v.abs_diff(120) <= 3), "{:?}", &out[..6]);
     }
 
     #[test]
