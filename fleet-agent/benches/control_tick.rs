@@ -25,6 +25,7 @@ use navifleet_agent::environment::{EndReason, Environment};
 use navifleet_agent::pilot::{Pilot, PolicyPilot};
 use navifleet_agent::simenv::SimEnvironment;
 use navifleet_dataset::camera::FrameTransform;
+use navifleet_dataset::image_io::DEFAULT_JPEG_QUALITY;
 use navifleet_policy::navigate::NavigatorConfig;
 use navifleet_policy::{Policy, PolicyConfig, PriorKind, set_fused_kernels};
 use navifleet_protocol::CheckpointId;
@@ -118,7 +119,7 @@ fn bench(preset: &'static str, o: &Options) -> Result<Row, String> {
             .map_err(|e| e.to_string())?,
     );
     let mut env = SimEnvironment::new(&cfg.environment.sim, cfg.control.rate_hz).map_err(|e| e.to_string())?;
-    let transform = FrameTransform { size: pilot.input_size(), jpeg_quality: Some(90) };
+    let transform = FrameTransform { size: pilot.input_size(), jpeg_quality: Some(DEFAULT_JPEG_QUALITY) };
     let limits = TickLimits { budget: cfg.latency_budget(), max_v: cfg.control.max_v, max_w: cfg.control.max_w };
     let mut rng = StdRng::seed_from_u64(0);
     let mut times = Vec::with_capacity(o.ticks);
@@ -140,8 +141,9 @@ fn bench(preset: &'static str, o: &Options) -> Result<Row, String> {
             }
             let frame = (obs.frame, obs.width, obs.height);
             let t0 = Instant::now();
-            let (decision, _) = run_tick(nav.as_mut(), &transform, frame, Some(90), &mut rng, &limits, t0)
-                .map_err(|e| e.to_string())?;
+            let (decision, _) =
+                run_tick(nav.as_mut(), &transform, frame, Some(DEFAULT_JPEG_QUALITY), &mut rng, &limits, t0)
+                    .map_err(|e| e.to_string())?;
             let latency = decision.latency;
             env.apply(decision.command).map_err(|e| e.to_string())?;
             if times.is_empty() && warm < o.warmup {

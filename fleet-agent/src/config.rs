@@ -11,6 +11,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use navifleet_dataset::image_io::DEFAULT_JPEG_QUALITY;
 use navifleet_policy::PriorKind;
 use navifleet_policy::device::DeviceSpec;
 use navifleet_policy::navigate::{ContextFill, NavigatorConfig};
@@ -187,7 +188,7 @@ impl Default for ControlConfig {
             health_min_ticks: 8,
             max_steps: 0,
             seed: 0,
-            model_jpeg_quality: 90,
+            model_jpeg_quality: DEFAULT_JPEG_QUALITY,
         }
     }
 }
@@ -243,7 +244,7 @@ pub struct RecordingConfig {
 
 impl Default for RecordingConfig {
     fn default() -> Self {
-        Self { enabled: true, jpeg_quality: 90 }
+        Self { enabled: true, jpeg_quality: DEFAULT_JPEG_QUALITY }
     }
 }
 

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use navifleet_dataset::SampleConfig;
+use navifleet_dataset::image_io::DEFAULT_JPEG_QUALITY;
 use navifleet_policy::config::{DistanceMask, SigmaSampler};
 use navifleet_policy::{Method, PolicyConfig, PriorKind, SamplerKind};
 use navifleet_protocol::NetworkConfig;
@@ -412,7 +413,7 @@ impl Default for EvalConfig {
             num_samples: 8,
             max_steps: 600,
             sim_config: None,
-            jpeg_quality: 90,
+            jpeg_quality: DEFAULT_JPEG_QUALITY,
             episode_deadline_ms: 600_000,
             trajectories: 4,
             timeout_s: 3600,

@@ -18,6 +18,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::ValueEnum;
+use navifleet_dataset::image_io::DEFAULT_JPEG_QUALITY;
 use navifleet_sim::SimConfig;
 use serde::Serialize;
 
@@ -56,7 +57,7 @@ pub struct SynthArgs {
     #[arg(long, default_value = "160x120", value_name = "WxH", env = "NAVIFLEET_SYNTH_IMAGE_SIZE")]
     pub image_size: ImageSize,
     /// JPEG quality of the recorded frames (1-100).
-    #[arg(long, default_value_t = 90, value_parser = clap::value_parser!(u8).range(1..=100), env = "NAVIFLEET_SYNTH_JPEG_QUALITY")]
+    #[arg(long, default_value_t = DEFAULT_JPEG_QUALITY, value_parser = clap::value_parser!(u8).range(1..=100), env = "NAVIFLEET_SYNTH_JPEG_QUALITY")]
     pub jpeg_quality: u8,
     /// Simulator settings.
     #[command(flatten)]
